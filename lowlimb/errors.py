@@ -1,0 +1,47 @@
+"""The project's exception hierarchy.
+
+Every error raised on purpose by lowlimb derives from :class:`LowLimbError`, so a caller
+can catch the whole family.  Errors about wrong *values* also derive from ``ValueError``
+(wrong *types* raise plain ``TypeError``).  Messages say what was expected, what came,
+and how to fix it.
+"""
+
+from __future__ import annotations
+
+__all__ = [
+    "LowLimbError",
+    "ModelError",
+    "InputError",
+    "CalibrationError",
+    "BundleError",
+    "TableError",
+    "ConvergenceError",
+]
+
+
+class LowLimbError(Exception):
+    """Base class of every error lowlimb raises on purpose."""
+
+
+class ModelError(LowLimbError, ValueError):
+    """A model definition is invalid (bad anatomy, a linkage that cannot assemble, ...)."""
+
+
+class InputError(LowLimbError, ValueError):
+    """User-supplied data (a trial file, a landmark set, a CLI argument) is invalid."""
+
+
+class CalibrationError(LowLimbError, ValueError):
+    """Calibration trials cannot support the requested estimate (too little motion, ...)."""
+
+
+class BundleError(LowLimbError, ValueError):
+    """A subject bundle or table file is missing, corrupt, or built for another model."""
+
+
+class TableError(BundleError):
+    """A coefficient table is invalid or was built for another model."""
+
+
+class ConvergenceError(LowLimbError, RuntimeError):
+    """An iterative solver (loop closure, optimisation) did not converge."""
