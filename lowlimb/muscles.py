@@ -1,0 +1,519 @@
+"""Muscle paths (via points and via cylinders), path length and moment arms.
+
+A muscle set *spec* (``lowlimb/data/muscle_sets/*.json``, user-editable) says which TLEM 1
+elements form each muscle's line of action (averaged point by point) and its area A_i.
+:func:`build_muscles` resolves it on a subject: points scaled with their segment's
+Matias matrix, cylinders scaled likewise.  The result, a :class:`MuscleSet`, is plain data
+(JSON round trip, stored in a subject bundle).
+
+Moment arms (muscle coefficients, eq. 4) are C_i = −∂L_i/∂y, from the frame Jacobians of
+the path points mapped through the closed chain's S (never by finite differences, never
+by the unit-force method, which is wrong under kinematic constraints):
+
+    ∂L/∂q = Σ_k g_kᵀ J_k,    g_k = ∂L/∂p_k (the path's unit directions at point k),
+
+with the tangent points of a wrap treated as points fixed on the cylinder's bone (the
+envelope theorem: sliding them along the surface changes L only to second order).  Points
+are grouped by segment, so one Jacobian per segment serves all muscles:
+Σ_k g_kᵀ J_k = Σ_seg (F_segᵀ J_v + M_segᵀ J_ω) with F_seg = Σ g_k and M_seg = Σ (p_k − o) × g_k.
+
+For the knee, this equals the moment arm about the axis normal to the four-bar's plane
+through the instantaneous centre of rotation (tests show it).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from functools import lru_cache
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import InputError, ModelError
+from .wrapping import Cylinder, path_points, wrap
+
+__all__ = [
+    "MUSCLE_SEGMENTS",
+    "PathPoint",
+    "WrapSurface",
+    "Muscle",
+    "MuscleSet",
+    "MusclePathState",
+    "load_muscle_set",
+    "build_muscles",
+    "muscle_set_from_json",
+    "path_state",
+    "muscle_lengths",
+    "length_gradients_q",
+    "moment_arms",
+    "path_polylines",
+]
+
+#: Segments muscles attach to (Pinocchio body frames of the same names).
+MUSCLE_SEGMENTS = ("pelvis", "femur", "patella", "tibia", "foot")
+MUSCLE_SET_FORMAT = "lowlimb-muscle-set"
+
+
+@dataclass(frozen=True)
+class PathPoint:
+    """A path point fixed on a segment: ``position_m`` (3,) in the segment frame."""
+
+    segment: str
+    position_m: np.ndarray
+
+
+@dataclass(frozen=True)
+class WrapSurface:
+    """A wrapping cylinder on ``segment`` acting on the straight segment between path
+    points ``after_point`` and ``after_point + 1``."""
+
+    name: str
+    segment: str
+    cylinder: Cylinder
+    after_point: int
+
+
+@dataclass(frozen=True)
+class Muscle:
+    """One line of action.
+
+    Attributes
+    ----------
+    name : str
+    group : {"flexor", "extensor"}
+    points : tuple[PathPoint, ...]
+        Origin, via points, insertion.
+    wraps : tuple[WrapSurface, ...]
+    area_m2 : float
+        Physiological cross-sectional area A_i (eq. 2).
+    elements : tuple[str, ...]
+        The TLEM elements it stands for.
+    """
+
+    name: str
+    group: str
+    points: tuple
+    wraps: tuple
+    area_m2: float
+    elements: tuple = ()
+
+    @property
+    def segments(self) -> tuple[str, ...]:
+        """Segments the path visits (in order, without repeats)."""
+        out: list[str] = []
+        for p in self.points:
+            if not out or out[-1] != p.segment:
+                out.append(p.segment)
+        return tuple(out)
+
+
+@dataclass(frozen=True, eq=False)
+class MuscleSet:
+    """The muscles of one subject (resolved geometry), plus precomputed index arrays."""
+
+    name: str
+    muscles: tuple
+    description: str = ""
+    # flattened points: segment index, local position, muscle index
+    _seg_idx: np.ndarray = field(default=None, repr=False)
+    _local: np.ndarray = field(default=None, repr=False)
+    _start: np.ndarray = field(default=None, repr=False)
+
+    def __post_init__(self):
+        seg_idx, local, start = [], [], [0]
+        for m in self.muscles:
+            for p in m.points:
+                seg_idx.append(MUSCLE_SEGMENTS.index(p.segment))
+                local.append(p.position_m)
+            start.append(len(local))
+        object.__setattr__(self, "_seg_idx", np.array(seg_idx, dtype=int))
+        object.__setattr__(self, "_local", np.array(local, dtype=float))
+        object.__setattr__(self, "_start", np.array(start, dtype=int))
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        return tuple(m.name for m in self.muscles)
+
+    @property
+    def areas_m2(self) -> np.ndarray:
+        return np.array([m.area_m2 for m in self.muscles])
+
+    def index(self, name: str) -> int:
+        try:
+            return self.names.index(name)
+        except ValueError:
+            raise InputError(f"unknown muscle {name!r} (this set has: {', '.join(self.names)})") from None
+
+    def to_json_dict(self) -> dict:
+        return {
+            "format": "lowlimb-muscle-paths",
+            "version": 1,
+            "name": self.name,
+            "description": self.description,
+            "units": "m, m^2; points in segment frames",
+            "muscles": [
+                {
+                    "name": m.name,
+                    "group": m.group,
+                    "area_m2": m.area_m2,
+                    "elements": list(m.elements),
+                    "points": [{"segment": p.segment, "position_m": p.position_m.tolist()} for p in m.points],
+                    "wraps": [
+                        {
+                            "name": w.name,
+                            "segment": w.segment,
+                            "after_point": w.after_point,
+                            "point_m": w.cylinder.point_m.tolist(),
+                            "axis": w.cylinder.axis.tolist(),
+                            "radius_m": w.cylinder.radius_m,
+                            "length_m": w.cylinder.length_m,
+                            "side": w.cylinder.side,
+                        }
+                        for w in m.wraps
+                    ],
+                }
+                for m in self.muscles
+            ],
+        }
+
+
+def muscle_set_from_json(d: dict, *, source: str = "muscle file") -> MuscleSet:
+    """Rebuild a :class:`MuscleSet` from :meth:`MuscleSet.to_json_dict` output, validating it."""
+    if d.get("format") != "lowlimb-muscle-paths":
+        raise InputError(f"{source}: field 'format' is {d.get('format')!r}, expected 'lowlimb-muscle-paths'")
+    muscles = []
+    for i, md in enumerate(d.get("muscles", [])):
+        where = f"{source}: muscles[{i}] ({md.get('name', '?')})"
+        pts = []
+        for j, p in enumerate(md["points"]):
+            if p["segment"] not in MUSCLE_SEGMENTS:
+                raise InputError(
+                    f"{where}: points[{j}] is on segment {p['segment']!r}, which does not exist "
+                    f"(segments: {', '.join(MUSCLE_SEGMENTS)})"
+                )
+            pts.append(PathPoint(p["segment"], np.asarray(p["position_m"], float)))
+        wraps = []
+        for w in md.get("wraps", []):
+            try:
+                cyl = Cylinder(
+                    point_m=np.asarray(w["point_m"], float),
+                    axis=np.asarray(w["axis"], float),
+                    radius_m=float(w["radius_m"]),
+                    length_m=None if w.get("length_m") is None else float(w["length_m"]),
+                    side=int(w.get("side", 0)),
+                )
+            except ModelError as e:
+                raise ModelError(f"{where}: wrap {w.get('name')!r}: {e}") from e
+            wraps.append(WrapSurface(w["name"], w["segment"], cyl, int(w["after_point"])))
+        area = float(md["area_m2"])
+        _check_area(area, where)
+        muscles.append(Muscle(md["name"], md["group"], tuple(pts), tuple(wraps), area, tuple(md.get("elements", []))))
+    return MuscleSet(d.get("name", "muscles"), tuple(muscles), d.get("description", ""))
+
+
+def _check_area(area: float, where: str) -> None:
+    if not np.isfinite(area) or area <= 0:
+        raise InputError(f"{where}: area must be a positive cross-sectional area (got {area}); fix 'area_cm2'")
+
+
+# --------------------------------------------------------------------------------------
+# Specs and building on a subject
+# --------------------------------------------------------------------------------------
+
+
+@lru_cache(maxsize=None)
+def _tlem_elements() -> dict:
+    raw = json.loads(resources.files("lowlimb").joinpath("data", "tlem1_muscles.json").read_text())
+    out = {}
+    for mus in raw["muscles"].values():
+        for e in mus["elements"]:
+            out[e["element"]] = e
+    return out
+
+
+def load_muscle_set(name_or_path: str | Path = "paper18") -> dict:
+    """Load a muscle set spec: a shipped name (``paper18``, ``tlem_elements``) or a JSON path."""
+    p = Path(str(name_or_path))
+    if p.suffix == ".json" or p.exists():
+        if not p.exists():
+            raise InputError(f"muscle set file {p} does not exist")
+        text, source = p.read_text(encoding="utf-8"), str(p)
+    else:
+        res = resources.files("lowlimb").joinpath("data", "muscle_sets", f"{name_or_path}.json")
+        if not res.is_file():
+            raise InputError(f"unknown muscle set {name_or_path!r}; shipped sets: paper18, tlem_elements (or give a .json path)")
+        text, source = res.read_text(encoding="utf-8"), f"muscle set {name_or_path!r}"
+    try:
+        spec = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InputError(f"{source}: not valid JSON ({e})") from e
+    if spec.get("format") != MUSCLE_SET_FORMAT:
+        raise InputError(f"{source}: field 'format' must be {MUSCLE_SET_FORMAT!r} (got {spec.get('format')!r})")
+    spec["_source"] = source
+    _validate_spec(spec)
+    return spec
+
+
+def _validate_spec(spec: dict) -> None:
+    src = spec.get("_source", "muscle set")
+    elems = _tlem_elements()
+    names = set()
+    for i, m in enumerate(spec.get("muscles", [])):
+        where = f"{src}: muscles[{i}]"
+        for k in ("name", "group", "elements", "area_cm2"):
+            if k not in m:
+                raise InputError(f"{where} lacks field {k!r}")
+        if m["name"] in names:
+            raise InputError(f"{where}: muscle name {m['name']!r} appears twice")
+        names.add(m["name"])
+        if m["group"] not in ("flexor", "extensor"):
+            raise InputError(f"{where}: group must be 'flexor' or 'extensor' (got {m['group']!r})")
+        for e in m["elements"]:
+            if e not in elems:
+                raise InputError(f"{where} ({m['name']}): unknown TLEM element {e!r}; see lowlimb/data/tlem1_muscles.json")
+        _check_area(float(m["area_cm2"]) * 1e-4, f"{where} ({m['name']})")
+        structs = {tuple(p["segment"] for p in elems[e]["points"]) for e in m["elements"]}
+        if len(structs) != 1:
+            raise InputError(f"{where} ({m['name']}): the elements {m['elements']} have different paths; they cannot be averaged")
+
+
+def build_muscles(subject, spec: dict | str = "paper18", *, reference_q=None) -> MuscleSet:
+    """Resolve a spec on a subject (points and cylinders scaled with their segments).
+
+    Each wrapping cylinder's side (the sense the path turns about its axis) is fixed at
+    the subject's reference pose (full extension, hip and ankle neutral) as the sense of
+    the unwrapped straight line there — TLEM's quadriceps pass anterior of the distal
+    femur, the gastrocnemii posterior.
+    """
+    if isinstance(spec, str):
+        spec = load_muscle_set(spec)
+    elems = _tlem_elements()
+    scale = {s: np.asarray(subject.segments[s].scale, float) for s in MUSCLE_SEGMENTS}
+    s_iso = {s: abs(np.linalg.det(scale[s])) ** (1.0 / 3.0) for s in MUSCLE_SEGMENTS}
+    mirror = subject.side == "left"
+    # Segment placements at the reference pose, to choose wrap sides.
+    ref = _reference_placements(subject)
+    muscles = []
+    for m in spec["muscles"]:
+        group = [elems[e] for e in m["elements"]]
+        npts = len(group[0]["points"])
+        pts = []
+        for j in range(npts):
+            seg = group[0]["points"][j]["segment"]
+            xyz = np.mean([np.asarray(g["points"][j]["xyz"], float) for g in group], axis=0)
+            if mirror:
+                xyz = xyz * np.array([1.0, 1.0, -1.0])
+            pts.append(PathPoint(seg, scale[seg] @ xyz))
+        wraps = []
+        for w in group[0].get("wrapping_surfaces", []):
+            seg = w["segment"]
+            a = np.mean([np.asarray(g["wrapping_surfaces"][0]["start_point"], float) for g in group], axis=0)
+            b = np.mean([np.asarray(g["wrapping_surfaces"][0]["end_point"], float) for g in group], axis=0)
+            axis = np.asarray(w["axis_direction"], float)
+            if mirror:
+                a, b, axis = (v * np.array([1.0, 1.0, -1.0]) for v in (a, b, axis))
+            centre = scale[seg] @ (0.5 * (a + b))
+            axis_s = scale[seg] @ axis
+            cyl0 = Cylinder(point_m=centre, axis=axis_s, radius_m=float(w["radius"]) * s_iso[seg],
+                            length_m=float(w["length"]) * s_iso[seg], side=0)
+            after = 0
+            side = _reference_side(cyl0, seg, pts[after], pts[after + 1], ref)
+            cyl = Cylinder(point_m=centre, axis=axis_s, radius_m=cyl0.radius_m, length_m=cyl0.length_m, side=side)
+            wraps.append(WrapSurface(w["name"], seg, cyl, after))
+        muscles.append(Muscle(m["name"], m["group"], tuple(pts), tuple(wraps), float(m["area_cm2"]) * 1e-4, tuple(m["elements"])))
+    return MuscleSet(spec.get("name", "muscles"), tuple(muscles), spec.get("description", ""))
+
+
+def _reference_placements(subject) -> dict:
+    from .anatomy import Placement
+
+    k = subject.knee
+    femur = Placement(np.eye(3), subject.hjc_in_pelvis_m)
+    return {
+        "pelvis": Placement.identity(),
+        "femur": femur,
+        "tibia": femur * k.femur_M_tibia_ref,
+        "patella": femur * k.femur_M_patella_ref,
+        "foot": femur * k.femur_M_tibia_ref * subject.ankle.tibia_M_foot_ref,
+    }
+
+
+def _reference_side(cyl: Cylinder, seg: str, p: PathPoint, q: PathPoint, ref: dict) -> int:
+    to_bone = ref[seg].inverse()
+    pb = to_bone.act(ref[p.segment].act(p.position_m))
+    qb = to_bone.act(ref[q.segment].act(q.position_m))
+    c = cyl.point_m
+    turn = float(np.dot(np.cross(pb - c, qb - c), cyl.axis))
+    return 1 if turn >= 0 else -1
+
+
+# --------------------------------------------------------------------------------------
+# Evaluation
+# --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, eq=False)
+class MusclePathState:
+    """Muscle paths at one configuration (world frame).
+
+    Attributes
+    ----------
+    lengths_m : (n_muscles,) float
+    points : list of (m_i, 3) float
+        The path vertices actually used (origin, via points, tangent points, insertion).
+    segments : list of tuple[str, ...]
+        The segment each vertex is fixed on.
+    gradients : list of (m_i, 3) float
+        ∂L/∂p_k at each vertex (unit-direction differences).
+    wrapped : list of tuple[bool, ...]
+        Per wrap surface, whether the path touches it.
+    """
+
+    lengths_m: np.ndarray
+    points: list
+    segments: list
+    gradients: list
+    wrapped: list
+    arcs: list
+
+
+def _segment_placements(model, data) -> list:
+    pd = data.pin_data
+    return [pd.oMf[model.frame_id[s]] for s in MUSCLE_SEGMENTS]
+
+
+def path_state(model, muscle_set: MuscleSet, data, q: np.ndarray | None = None) -> MusclePathState:
+    """Evaluate every muscle path (runs forward kinematics when ``q`` is given)."""
+    pm, pd = model.pin_model, data.pin_data
+    if q is not None:
+        pin.forwardKinematics(pm, pd, np.asarray(q, float))
+    pin.updateFramePlacements(pm, pd)
+    oM = _segment_placements(model, data)
+    R = np.array([M.rotation for M in oM])
+    t = np.array([M.translation for M in oM])
+    si = muscle_set._seg_idx
+    world = np.einsum("nij,nj->ni", R[si], muscle_set._local) + t[si]
+    lengths = np.empty(len(muscle_set.muscles))
+    pts_all, segs_all, grads_all, wrapped_all, arcs_all = [], [], [], [], []
+    for i, m in enumerate(muscle_set.muscles):
+        P = world[muscle_set._start[i] : muscle_set._start[i + 1]]
+        segs = [p.segment for p in m.points]
+        verts = [P[0]]
+        vsegs = [segs[0]]
+        grads = [np.zeros(3)]
+        total = 0.0
+        wmap = {w.after_point: w for w in m.wraps}
+        wrapped = []
+        arcs = []
+        for k in range(len(P) - 1):
+            w = wmap.get(k)
+            if w is None:
+                d = P[k + 1] - P[k]
+                length = float(np.linalg.norm(d))
+                u = d / length if length > 0 else np.zeros(3)
+                grads[-1] = grads[-1] - u
+                verts.append(P[k + 1])
+                vsegs.append(segs[k + 1])
+                grads.append(u.copy())
+                total += length
+            else:
+                Mb = oM[MUSCLE_SEGMENTS.index(w.segment)]
+                Rb, tb = Mb.rotation, Mb.translation
+                pb = Rb.T @ (P[k] - tb)
+                qb = Rb.T @ (P[k + 1] - tb)
+                res = wrap(w.cylinder, pb, qb)
+                total += res.length_m
+                wrapped.append(bool(res.wrapped))
+                arcs.append((w, pb, qb, Rb, tb))
+                gp = Rb @ res.grad_p
+                gq = Rb @ res.grad_q
+                grads[-1] = grads[-1] + gp
+                if res.wrapped:
+                    # tangent points, fixed on the cylinder's bone for the Jacobian
+                    verts += [Rb @ res.t1 + tb, Rb @ res.t2 + tb]
+                    vsegs += [w.segment, w.segment]
+                    grads += [-gp, -gq]
+                verts.append(P[k + 1])
+                vsegs.append(segs[k + 1])
+                grads.append(gq.copy())
+        lengths[i] = total
+        pts_all.append(np.array(verts))
+        segs_all.append(tuple(vsegs))
+        grads_all.append(np.array(grads))
+        wrapped_all.append(tuple(wrapped))
+        arcs_all.append(arcs)
+    return MusclePathState(lengths, pts_all, segs_all, grads_all, wrapped_all, arcs_all)
+
+
+def muscle_lengths(model, muscle_set: MuscleSet, data, q: np.ndarray) -> np.ndarray:
+    """Path lengths (n_muscles,), m."""
+    return path_state(model, muscle_set, data, q).lengths_m
+
+
+def length_gradients_q(model, muscle_set: MuscleSet, data, q: np.ndarray, *, state: MusclePathState | None = None) -> np.ndarray:
+    """∂L/∂q (n_muscles, nv) from the points' frame Jacobians (tangent points bone-fixed)."""
+    pm, pd = model.pin_model, data.pin_data
+    q = np.asarray(q, float)
+    pin.computeJointJacobians(pm, pd, q)
+    pin.updateFramePlacements(pm, pd)
+    if state is None:
+        state = path_state(model, muscle_set, data)
+    fids = [model.frame_id[s] for s in MUSCLE_SEGMENTS]
+    J = [pin.getFrameJacobian(pm, pd, f, pin.LOCAL_WORLD_ALIGNED) for f in fids]
+    origins = [pd.oMf[f].translation for f in fids]
+    out = np.zeros((len(muscle_set.muscles), model.nv))
+    for i in range(len(muscle_set.muscles)):
+        pts, segs, g = state.points[i], state.segments[i], state.gradients[i]
+        for s_name in set(segs):
+            si = MUSCLE_SEGMENTS.index(s_name)
+            mask = np.array([x == s_name for x in segs])
+            F = g[mask].sum(axis=0)
+            Mo = np.cross(pts[mask] - origins[si], g[mask]).sum(axis=0)
+            out[i] += J[si][:3].T @ F + J[si][3:].T @ Mo
+    return out
+
+
+def moment_arms(model, muscle_set: MuscleSet, data, q: np.ndarray) -> np.ndarray:
+    """Muscle coefficients C = −∂L/∂y (n_muscles, ny), m (rad-based coordinates).
+
+    Knee flexion positive: flexors > 0, extensors < 0.
+    """
+    from .model import coupling
+
+    q = np.asarray(q, float)
+    dl = length_gradients_q(model, muscle_set, data, q)
+    S = coupling(model, data, q, jacobians_ready=False)
+    return -(dl @ S)
+
+
+def path_polylines(model, muscle_set: MuscleSet, data, q: np.ndarray | None = None, *, n_arc: int = 8) -> dict:
+    """Each muscle's path for drawing (world, (m_i, 3)): the same vertices as the moment
+    arms use, with the arc on each wrapping cylinder sampled (``n_arc`` samples)."""
+    st = path_state(model, muscle_set, data, q)
+    out = {}
+    for i, m in enumerate(muscle_set.muscles):
+        if not m.wraps:
+            out[m.name] = st.points[i].copy()
+            continue
+        P = st.points[i]
+        segs = st.segments[i]
+        # rebuild with arcs: walk the original points, replacing each wrapped segment
+        verts = []
+        arcs = {id(a[0]): a for a in st.arcs[i]}
+        orig = [p for p in m.points]
+        wmap = {w.after_point: w for w in m.wraps}
+        pd = data.pin_data
+        for k in range(len(orig)):
+            Mseg = pd.oMf[model.frame_id[orig[k].segment]]
+            verts.append(Mseg.act(orig[k].position_m))
+            w = wmap.get(k)
+            if w is not None and k + 1 < len(orig):
+                _, pb, qb, Rb, tb = arcs[id(w)]
+                poly = path_points(w.cylinder, pb, qb, n_arc=n_arc)
+                verts.extend(list(poly[1:-1] @ Rb.T + tb))
+        del P, segs
+        out[m.name] = np.array(verts)
+    return out
