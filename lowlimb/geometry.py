@@ -15,6 +15,7 @@ __all__ = [
     "frame_from_axes",
     "rotation_to_rpy",
     "circle_point_at_distance",
+    "circle_branch",
 ]
 
 
@@ -79,10 +80,16 @@ def rotation_to_rpy(r: np.ndarray) -> np.ndarray:
 
 
 def circle_point_at_distance(
-    centre: np.ndarray, axis: np.ndarray, point0: np.ndarray, target: np.ndarray, distance: float, *, near: float = 0.0
+    centre: np.ndarray, axis: np.ndarray, point0: np.ndarray, target: np.ndarray, distance: float, *,
+    near: float = 0.0, branch: int = 0,
 ) -> float:
     """Angle θ (rad) about ``axis`` through ``centre`` that puts the rotated ``point0`` at
-    ``distance`` from ``target``; of the two solutions the one closest to ``near``.
+    ``distance`` from ``target``.
+
+    The two solutions are ``atan2(b, a) ± acos(c / ρ)``; ``branch`` = +1 or −1 picks one
+    (a continuous branch as long as the linkage does not pass its dead point), ``branch`` = 0
+    the one closest to ``near``.  :func:`circle_branch` tells which branch a known solution
+    is on.
 
     Used for the patella: its ligament end turns about the patellofemoral hinge and must
     stay at the ligament's length from the tibial tuberosity.
@@ -110,6 +117,20 @@ def circle_point_at_distance(
         )
     base = math.atan2(b, a)
     delta = math.acos(c / rho)
+    if branch:
+        t = base + branch * delta
+        return math.atan2(math.sin(t), math.cos(t))
     sols = [base + delta, base - delta]
     sols = [math.atan2(math.sin(t), math.cos(t)) for t in sols]
     return min(sols, key=lambda t: abs(math.atan2(math.sin(t - near), math.cos(t - near))))
+
+
+def circle_branch(centre, axis, point0, target, distance, theta: float) -> int:
+    """Which branch (+1 / −1) of :func:`circle_point_at_distance` the solution ``theta`` is on."""
+    best = None
+    for br in (1, -1):
+        t = circle_point_at_distance(centre, axis, point0, target, distance, branch=br)
+        err = abs(math.atan2(math.sin(t - theta), math.cos(t - theta)))
+        if best is None or err < best[0]:
+            best = (err, br)
+    return best[1]

@@ -116,6 +116,7 @@ class LimbModel:
     y_v: np.ndarray = field(default=None, repr=False)
     n_rows: int = 0
     lig_rot_tibia: np.ndarray = field(default=None, repr=False)
+    patella_branch: int = 1
 
     @property
     def ny(self) -> int:
@@ -151,7 +152,6 @@ class LimbData:
     S: np.ndarray
     Jc: np.ndarray
     last_phi: float = 0.0
-    last_patella: float = 0.0
 
 
 # --------------------------------------------------------------------------------------
@@ -258,6 +258,13 @@ def _build(text: str, desc: dict, subject: Subject, *, floating: bool, urdf_path
     from .urdf import ligament_frame_rotation
 
     lig_rot = ligament_frame_rotation(subject)
+    k = subject.knee
+    from .geometry import circle_branch
+
+    branch = circle_branch(
+        k.patella_point_femur_m, k.patella_axis_femur, k.femur_M_patella_ref.act(k.ligament_patella_m),
+        k.femur_M_tibia_ref.act(k.ligament_tibia_m), k.ligament_length_m, 0.0,
+    )
     model = LimbModel(
         pin_model=pm,
         subject=subject,
@@ -275,6 +282,7 @@ def _build(text: str, desc: dict, subject: Subject, *, floating: bool, urdf_path
         y_v=np.array(y_v, dtype=int),
         n_rows=n_rows,
         lig_rot_tibia=lig_rot,
+        patella_branch=branch,
     )
     return model
 
@@ -381,8 +389,8 @@ def _analytic_knee(model: LimbModel, data: LimbData, phi: float) -> None:
     pr = knee.femur_M_patella_ref
     pf = knee.patella_point_femur_m
     apex0 = pr.act(knee.ligament_patella_m)
-    theta = circle_point_at_distance(pf, knee.patella_axis_femur, apex0, tt_femur, knee.ligament_length_m, near=data.last_patella)
-    data.last_patella = theta
+    theta = circle_point_at_distance(pf, knee.patella_axis_femur, apex0, tt_femur, knee.ligament_length_m,
+                                     branch=model.patella_branch)
     q[iq["patella_hinge"]] = theta
     # ligament direction in the swing joint frame (at the tibial end)
     from .geometry import axis_angle

@@ -33,7 +33,7 @@ import numpy as np
 import pinocchio as pin
 
 from .errors import InputError, ModelError
-from .wrapping import Cylinder, path_points, wrap
+from .wrapping import Cylinder, path_points, wrap_batch
 
 __all__ = [
     "MUSCLE_SEGMENTS",
@@ -121,17 +121,45 @@ class MuscleSet:
     _seg_idx: np.ndarray = field(default=None, repr=False)
     _local: np.ndarray = field(default=None, repr=False)
     _start: np.ndarray = field(default=None, repr=False)
+    _straight: tuple = field(default=None, repr=False)
+    _wrap_groups: tuple = field(default=None, repr=False)
 
     def __post_init__(self):
         seg_idx, local, start = [], [], [0]
-        for m in self.muscles:
+        sa, sb, smus = [], [], []
+        groups: dict = {}
+        for i, m in enumerate(self.muscles):
+            base = len(local)
             for p in m.points:
                 seg_idx.append(MUSCLE_SEGMENTS.index(p.segment))
                 local.append(p.position_m)
             start.append(len(local))
+            wmap = {w.after_point: w for w in m.wraps}
+            for k in range(len(m.points) - 1):
+                w = wmap.get(k)
+                if w is None:
+                    sa.append(base + k)
+                    sb.append(base + k + 1)
+                    smus.append(i)
+                else:
+                    c = w.cylinder
+                    key = (w.segment, tuple(c.point_m), tuple(c.axis), c.radius_m, c.side)
+                    g = groups.setdefault(key, {"wrap": w, "a": [], "b": [], "mus": []})
+                    g["a"].append(base + k)
+                    g["b"].append(base + k + 1)
+                    g["mus"].append(i)
         object.__setattr__(self, "_seg_idx", np.array(seg_idx, dtype=int))
-        object.__setattr__(self, "_local", np.array(local, dtype=float))
+        object.__setattr__(self, "_local", np.array(local, dtype=float).reshape(-1, 3))
         object.__setattr__(self, "_start", np.array(start, dtype=int))
+        object.__setattr__(self, "_straight", (np.array(sa, int), np.array(sb, int), np.array(smus, int)))
+        object.__setattr__(
+            self,
+            "_wrap_groups",
+            tuple(
+                (g["wrap"], MUSCLE_SEGMENTS.index(g["wrap"].segment), np.array(g["a"]), np.array(g["b"]), np.array(g["mus"]))
+                for g in groups.values()
+            ),
+        )
 
     @property
     def names(self) -> tuple[str, ...]:
@@ -357,32 +385,38 @@ def _reference_side(cyl: Cylinder, seg: str, p: PathPoint, q: PathPoint, ref: di
 
 @dataclass(frozen=True, eq=False)
 class MusclePathState:
-    """Muscle paths at one configuration (world frame).
+    """Muscle paths at one configuration (world frame), as flat vertex arrays.
+
+    Every path vertex that carries force is listed once: origins, via points and
+    insertions, and for each wrapping cylinder its two tangent points (fixed on the
+    cylinder's bone for the Jacobian; when the path does not touch the cylinder their
+    contributions cancel exactly).
 
     Attributes
     ----------
     lengths_m : (n_muscles,) float
-    points : list of (m_i, 3) float
-        The path vertices actually used (origin, via points, tangent points, insertion).
-    segments : list of tuple[str, ...]
-        The segment each vertex is fixed on.
-    gradients : list of (m_i, 3) float
-        ∂L/∂p_k at each vertex (unit-direction differences).
-    wrapped : list of tuple[bool, ...]
-        Per wrap surface, whether the path touches it.
+    vert_pos_m : (V, 3) float
+    vert_segment : (V,) int
+        Index into :data:`MUSCLE_SEGMENTS`.
+    vert_muscle : (V,) int
+    vert_grad : (V, 3) float
+        ∂L/∂p at the vertex; a tension T pulls the vertex's segment with −T·vert_grad.
+    wrapped : (n_muscles,) bool
+        Whether the muscle touches any of its cylinders.
+    world_points_m : (P, 3) float
+        The muscle set's defined path points (origin, vias, insertion) in world.
+    wrap_data : tuple
+        Per wrap group: (WrapSurface, p_bone (n,3), q_bone (n,3), muscles (n,), placement).
     """
 
     lengths_m: np.ndarray
-    points: list
-    segments: list
-    gradients: list
-    wrapped: list
-    arcs: list
-
-
-def _segment_placements(model, data) -> list:
-    pd = data.pin_data
-    return [pd.oMf[model.frame_id[s]] for s in MUSCLE_SEGMENTS]
+    vert_pos_m: np.ndarray
+    vert_segment: np.ndarray
+    vert_muscle: np.ndarray
+    vert_grad: np.ndarray
+    wrapped: np.ndarray
+    world_points_m: np.ndarray
+    wrap_data: tuple
 
 
 def path_state(model, muscle_set: MuscleSet, data, q: np.ndarray | None = None) -> MusclePathState:
@@ -391,61 +425,60 @@ def path_state(model, muscle_set: MuscleSet, data, q: np.ndarray | None = None) 
     if q is not None:
         pin.forwardKinematics(pm, pd, np.asarray(q, float))
     pin.updateFramePlacements(pm, pd)
-    oM = _segment_placements(model, data)
-    R = np.array([M.rotation for M in oM])
-    t = np.array([M.translation for M in oM])
-    si = muscle_set._seg_idx
-    world = np.einsum("nij,nj->ni", R[si], muscle_set._local) + t[si]
-    lengths = np.empty(len(muscle_set.muscles))
-    pts_all, segs_all, grads_all, wrapped_all, arcs_all = [], [], [], [], []
-    for i, m in enumerate(muscle_set.muscles):
-        P = world[muscle_set._start[i] : muscle_set._start[i + 1]]
-        segs = [p.segment for p in m.points]
-        verts = [P[0]]
-        vsegs = [segs[0]]
-        grads = [np.zeros(3)]
-        total = 0.0
-        wmap = {w.after_point: w for w in m.wraps}
-        wrapped = []
-        arcs = []
-        for k in range(len(P) - 1):
-            w = wmap.get(k)
-            if w is None:
-                d = P[k + 1] - P[k]
-                length = float(np.linalg.norm(d))
-                u = d / length if length > 0 else np.zeros(3)
-                grads[-1] = grads[-1] - u
-                verts.append(P[k + 1])
-                vsegs.append(segs[k + 1])
-                grads.append(u.copy())
-                total += length
-            else:
-                Mb = oM[MUSCLE_SEGMENTS.index(w.segment)]
-                Rb, tb = Mb.rotation, Mb.translation
-                pb = Rb.T @ (P[k] - tb)
-                qb = Rb.T @ (P[k + 1] - tb)
-                res = wrap(w.cylinder, pb, qb)
-                total += res.length_m
-                wrapped.append(bool(res.wrapped))
-                arcs.append((w, pb, qb, Rb, tb))
-                gp = Rb @ res.grad_p
-                gq = Rb @ res.grad_q
-                grads[-1] = grads[-1] + gp
-                if res.wrapped:
-                    # tangent points, fixed on the cylinder's bone for the Jacobian
-                    verts += [Rb @ res.t1 + tb, Rb @ res.t2 + tb]
-                    vsegs += [w.segment, w.segment]
-                    grads += [-gp, -gq]
-                verts.append(P[k + 1])
-                vsegs.append(segs[k + 1])
-                grads.append(gq.copy())
-        lengths[i] = total
-        pts_all.append(np.array(verts))
-        segs_all.append(tuple(vsegs))
-        grads_all.append(np.array(grads))
-        wrapped_all.append(tuple(wrapped))
-        arcs_all.append(arcs)
-    return MusclePathState(lengths, pts_all, segs_all, grads_all, wrapped_all, arcs_all)
+    fids = [model.frame_id[s] for s in MUSCLE_SEGMENTS]
+    R = np.array([pd.oMf[f].rotation for f in fids])
+    t = np.array([pd.oMf[f].translation for f in fids])
+    ms = muscle_set
+    si = ms._seg_idx
+    world = np.einsum("nij,nj->ni", R[si], ms._local) + t[si]
+    n = len(ms.muscles)
+    sa, sb, smus = ms._straight
+    d = world[sb] - world[sa]
+    ln = np.sqrt(np.einsum("ij,ij->i", d, d))
+    u = d / np.where(ln > 0, ln, 1.0)[:, None]
+    lengths = np.bincount(smus, weights=ln, minlength=n).astype(float)
+    pos = [world[sa], world[sb]]
+    seg = [si[sa], si[sb]]
+    mus = [smus, smus]
+    grad = [-u, u]
+    wrapped = np.zeros(n, dtype=bool)
+    wrap_data = []
+    for w, wseg, wa, wb, wmus in ms._wrap_groups:
+        Rb, tb = R[wseg], t[wseg]
+        pb = (world[wa] - tb) @ Rb
+        qb = (world[wb] - tb) @ Rb
+        res = wrap_batch(w.cylinder, pb, qb)
+        lengths += np.bincount(wmus, weights=res.length_m, minlength=n)
+        wrapped[wmus] |= res.wrapped
+        gp = res.grad_p @ Rb.T
+        gq = res.grad_q @ Rb.T
+        t1 = res.t1 @ Rb.T + tb
+        t2 = res.t2 @ Rb.T + tb
+        wsegs = np.full(len(wa), wseg)
+        pos += [world[wa], t1, t2, world[wb]]
+        seg += [si[wa], wsegs, wsegs, si[wb]]
+        mus += [wmus] * 4
+        grad += [gp, -gp, -gq, gq]
+        wrap_data.append((w, pb, qb, wmus, (Rb, tb), res))
+    return MusclePathState(
+        lengths_m=lengths,
+        vert_pos_m=np.concatenate(pos),
+        vert_segment=np.concatenate(seg),
+        vert_muscle=np.concatenate(mus),
+        vert_grad=np.concatenate(grad),
+        wrapped=wrapped,
+        world_points_m=world,
+        wrap_data=tuple(wrap_data),
+    )
+
+
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cross product (n, 3) × (n, 3); np.cross costs ~10× more on small arrays."""
+    out = np.empty_like(a)
+    out[:, 0] = a[:, 1] * b[:, 2] - a[:, 2] * b[:, 1]
+    out[:, 1] = a[:, 2] * b[:, 0] - a[:, 0] * b[:, 2]
+    out[:, 2] = a[:, 0] * b[:, 1] - a[:, 1] * b[:, 0]
+    return out
 
 
 def muscle_lengths(model, muscle_set: MuscleSet, data, q: np.ndarray) -> np.ndarray:
@@ -461,18 +494,24 @@ def length_gradients_q(model, muscle_set: MuscleSet, data, q: np.ndarray, *, sta
     pin.updateFramePlacements(pm, pd)
     if state is None:
         state = path_state(model, muscle_set, data)
-    fids = [model.frame_id[s] for s in MUSCLE_SEGMENTS]
-    J = [pin.getFrameJacobian(pm, pd, f, pin.LOCAL_WORLD_ALIGNED) for f in fids]
-    origins = [pd.oMf[f].translation for f in fids]
-    out = np.zeros((len(muscle_set.muscles), model.nv))
-    for i in range(len(muscle_set.muscles)):
-        pts, segs, g = state.points[i], state.segments[i], state.gradients[i]
-        for s_name in set(segs):
-            si = MUSCLE_SEGMENTS.index(s_name)
-            mask = np.array([x == s_name for x in segs])
-            F = g[mask].sum(axis=0)
-            Mo = np.cross(pts[mask] - origins[si], g[mask]).sum(axis=0)
-            out[i] += J[si][:3].T @ F + J[si][3:].T @ Mo
+    n = len(muscle_set.muscles)
+    out = np.zeros((n, model.nv))
+    g = state.vert_grad
+    for si, s_name in enumerate(MUSCLE_SEGMENTS):
+        mask = state.vert_segment == si
+        if not mask.any():
+            continue
+        f = model.frame_id[s_name]
+        J = pin.getFrameJacobian(pm, pd, f, pin.LOCAL_WORLD_ALIGNED)
+        o = pd.oMf[f].translation
+        gm = g[mask]
+        mom = _cross(state.vert_pos_m[mask] - o, gm)
+        idx = state.vert_muscle[mask]
+        F = np.zeros((n, 3))
+        Mo = np.zeros((n, 3))
+        np.add.at(F, idx, gm)
+        np.add.at(Mo, idx, mom)
+        out += F @ J[:3] + Mo @ J[3:]
     return out
 
 
@@ -490,30 +529,23 @@ def moment_arms(model, muscle_set: MuscleSet, data, q: np.ndarray) -> np.ndarray
 
 
 def path_polylines(model, muscle_set: MuscleSet, data, q: np.ndarray | None = None, *, n_arc: int = 8) -> dict:
-    """Each muscle's path for drawing (world, (m_i, 3)): the same vertices as the moment
-    arms use, with the arc on each wrapping cylinder sampled (``n_arc`` samples)."""
+    """Each muscle's path for drawing (world, (m_i, 3)): the defined path points of
+    :func:`path_state`, with each wrapped arc sampled by :func:`lowlimb.wrapping.path_points`
+    (the same cylinder geometry as the lengths and moment arms)."""
     st = path_state(model, muscle_set, data, q)
+    ms = muscle_set
+    arc = {}
+    for w, pb, qb, wmus, (Rb, tb), res in st.wrap_data:
+        for j, i in enumerate(wmus):
+            poly = path_points(w.cylinder, pb[j], qb[j], n_arc=n_arc)
+            arc[(int(i), w.after_point)] = poly[1:-1] @ Rb.T + tb
     out = {}
-    for i, m in enumerate(muscle_set.muscles):
-        if not m.wraps:
-            out[m.name] = st.points[i].copy()
-            continue
-        P = st.points[i]
-        segs = st.segments[i]
-        # rebuild with arcs: walk the original points, replacing each wrapped segment
+    for i, m in enumerate(ms.muscles):
+        P = st.world_points_m[ms._start[i] : ms._start[i + 1]]
         verts = []
-        arcs = {id(a[0]): a for a in st.arcs[i]}
-        orig = [p for p in m.points]
-        wmap = {w.after_point: w for w in m.wraps}
-        pd = data.pin_data
-        for k in range(len(orig)):
-            Mseg = pd.oMf[model.frame_id[orig[k].segment]]
-            verts.append(Mseg.act(orig[k].position_m))
-            w = wmap.get(k)
-            if w is not None and k + 1 < len(orig):
-                _, pb, qb, Rb, tb = arcs[id(w)]
-                poly = path_points(w.cylinder, pb, qb, n_arc=n_arc)
-                verts.extend(list(poly[1:-1] @ Rb.T + tb))
-        del P, segs
-        out[m.name] = np.array(verts)
+        for k in range(len(P)):
+            verts.append(P[k][None, :])
+            if (i, k) in arc:
+                verts.append(arc[(i, k)])
+        out[m.name] = np.concatenate(verts)
     return out
