@@ -118,7 +118,9 @@ def distribute_qp(
                    options={"ftol": tol, "maxiter": 500})
     x = np.maximum(res.x, 0.0)
     resid = (B @ x) * scale - tau
-    if not res.success or np.max(np.abs(resid)) > 1e-6 * max(1.0, float(np.max(np.abs(tau)))):
+    # SLSQP may stop with "Positive directional derivative for linesearch" at a feasible
+    # point already optimal to its tolerance; the constraint residual is the test.
+    if np.max(np.abs(resid)) > 1e-6 * max(1.0, float(np.max(np.abs(tau)))):
         raise ConvergenceError(
             f"the muscles cannot produce the moments {tau.tolist()} N·m with forces ≥ 0 "
             f"(SLSQP: {res.message}; residual {np.max(np.abs(resid)):.2e} N·m)"

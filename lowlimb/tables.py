@@ -40,12 +40,17 @@ __all__ = [
     "save_tables",
     "model_hash",
     "muscle_dependencies",
+    "TableLookup",
 ]
 
 JOINT_COORDINATES = ("hip_flexion", "hip_adduction", "hip_rotation", "knee_flexion", "ankle_flexion")
 _HIP = ("hip_flexion", "hip_adduction", "hip_rotation")
 TABLE_FORMAT = "lowlimb-tables"
 TABLE_VERSION = 1
+#: Per muscle and grid point: C, unit force (3), unit moment (3), patella hinge moment.
+N_MUSCLE_FEATURES = 8
+#: Patellar ligament per grid point: unit force (3), unit moment (3), patella hinge moment.
+N_LIGAMENT_FEATURES = 7
 
 
 @dataclass(frozen=True)
@@ -114,7 +119,8 @@ class _Group:
     start: np.ndarray
     step: np.ndarray
     n: np.ndarray
-    values: np.ndarray  # (N_flat, m)
+    values: np.ndarray  # (N_flat, m * K)
+    n_features: int
     y_index: np.ndarray  # positions of coords in JOINT_COORDINATES
     offsets: np.ndarray = field(repr=False, default=None)  # (2^d, d)
     strides: np.ndarray = field(repr=False, default=None)
@@ -124,7 +130,7 @@ class _Group:
         return tuple(int(x) for x in self.n)
 
 
-def _make_group(coords, muscles, axes, values) -> _Group:
+def _make_group(coords, muscles, axes, values, n_features: int) -> _Group:
     d = len(coords)
     start = np.array([a[0] for a in axes])
     step = np.array([a[1] - a[0] if len(a) > 1 else 1.0 for a in axes])
@@ -137,7 +143,8 @@ def _make_group(coords, muscles, axes, values) -> _Group:
         start=start,
         step=step,
         n=n,
-        values=np.asarray(values, float).reshape(int(np.prod(n)), len(muscles)),
+        values=np.asarray(values, float).reshape(int(np.prod(n)), len(muscles) * n_features),
+        n_features=int(n_features),
         y_index=np.array([JOINT_COORDINATES.index(c) for c in coords], int),
         offsets=offsets,
         strides=strides,
@@ -163,6 +170,7 @@ class CoefficientTables:
     workspace: Workspace
     model_hash: str
     groups: tuple
+    ligament: _Group = None
     build_seconds: float = 0.0
 
     @property
@@ -182,44 +190,81 @@ class CoefficientTables:
                 "rebuild them with `lowlimb tables SUBJECT`"
             )
 
-    def knee_coefficients(self, y: np.ndarray, out: np.ndarray | None = None) -> tuple[np.ndarray, bool]:
-        """Interpolated knee coefficients C (n,) at joint coordinates ``y`` (5,), and whether
-        ``y`` is inside the workspace (when not, C is NaN: never extrapolated)."""
-        c = np.empty(self.n_muscles) if out is None else out
+    @staticmethod
+    def _interp(g: _Group, y: np.ndarray):
+        u = (y[g.y_index] - g.start) / g.step
+        if np.any(u < -1e-9) or np.any(u > g.n - 1 + 1e-9):
+            return None
+        i = np.minimum(np.maximum(np.floor(u).astype(int), 0), g.n - 2)
+        w = u - i
+        flat = (i + g.offsets) @ g.strides
+        wc = np.prod(np.where(g.offsets == 1, w, 1.0 - w), axis=1)
+        return wc @ g.values[flat]
+
+    @staticmethod
+    def _interp_batch(g: _Group, Y: np.ndarray):
+        u = (Y[:, g.y_index] - g.start) / g.step
+        ok = np.all((u >= -1e-9) & (u <= g.n - 1 + 1e-9), axis=1)
+        i = np.minimum(np.maximum(np.floor(u).astype(int), 0), g.n - 2)
+        w = u - i
+        flat = (i[:, None, :] + g.offsets[None]) @ g.strides  # (nf, 2^d)
+        wc = np.prod(np.where(g.offsets[None] == 1, w[:, None, :], 1.0 - w[:, None, :]), axis=2)
+        vals = np.einsum("fc,fcm->fm", wc, g.values[flat])
+        vals[~ok] = np.nan
+        return vals, ok
+
+    def lookup(self, y: np.ndarray) -> "TableLookup":
+        """Everything tabulated, interpolated at joint coordinates ``y`` (5,), rad.
+
+        Outside the workspace the values are NaN and ``inside`` is False (never
+        extrapolated)."""
+        n = self.n_muscles
+        feat = np.full((n, N_MUSCLE_FEATURES), np.nan)
         inside = True
         for g in self.groups:
-            u = (y[g.y_index] - g.start) / g.step
-            i = np.floor(u).astype(int)
-            if np.any(u < -1e-9) or np.any(u > g.n - 1 + 1e-9):
+            v = self._interp(g, y)
+            if v is None:
                 inside = False
-                c[g.muscles] = np.nan
                 continue
-            i = np.minimum(np.maximum(i, 0), g.n - 2)
-            w = u - i
-            flat = (i + g.offsets) @ g.strides
-            wc = np.prod(np.where(g.offsets == 1, w, 1.0 - w), axis=1)
-            c[g.muscles] = wc @ g.values[flat]
+            feat[g.muscles] = v.reshape(len(g.muscles), g.n_features)
+        lig = self._interp(self.ligament, y)
+        if lig is None:
+            inside = False
+            lig = np.full(N_LIGAMENT_FEATURES, np.nan)
+        return TableLookup(feat[:, 0], feat[:, 1:4], feat[:, 4:7], feat[:, 7], lig[:3], lig[3:6], float(lig[6]), inside)
+
+    def lookup_batch(self, Y: np.ndarray) -> "TableLookup":
+        """Vectorised :meth:`lookup` for Y (n_frames, 5): arrays gain a leading frame axis
+        and ``inside`` is (n_frames,) bool."""
+        Y = np.asarray(Y, float)
+        nf = Y.shape[0]
+        feat = np.empty((nf, self.n_muscles, N_MUSCLE_FEATURES))
+        inside = np.ones(nf, dtype=bool)
+        for g in self.groups:
+            v, ok = self._interp_batch(g, Y)
+            inside &= ok
+            feat[:, g.muscles] = v.reshape(nf, len(g.muscles), g.n_features)
+        lig, ok = self._interp_batch(self.ligament, Y)
+        inside &= ok
+        return TableLookup(feat[..., 0], feat[..., 1:4], feat[..., 4:7], feat[..., 7], lig[:, :3], lig[:, 3:6], lig[:, 6], inside)
+
+    def knee_coefficients(self, y: np.ndarray) -> tuple[np.ndarray, bool]:
+        """Interpolated knee coefficients C (n,) at ``y`` (5,) and whether ``y`` is inside
+        the workspace (outside: NaN, never extrapolated)."""
+        c = np.full(self.n_muscles, np.nan)
+        inside = True
+        for g in self.groups:
+            v = self._interp(g, y)
+            if v is None:
+                inside = False
+                continue
+            c[g.muscles] = v.reshape(len(g.muscles), g.n_features)[:, 0]
         return c, inside
 
     def knee_coefficients_batch(self, Y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Vectorised :meth:`knee_coefficients` for Y (n_frames, 5): C (n_frames, n) and
-        inside (n_frames,) bool; rows outside the workspace are NaN."""
-        Y = np.asarray(Y, float)
-        nf = Y.shape[0]
-        C = np.empty((nf, self.n_muscles))
-        inside = np.ones(nf, dtype=bool)
-        for g in self.groups:
-            u = (Y[:, g.y_index] - g.start) / g.step
-            ok = np.all((u >= -1e-9) & (u <= g.n - 1 + 1e-9), axis=1)
-            inside &= ok
-            i = np.minimum(np.maximum(np.floor(u).astype(int), 0), g.n - 2)
-            w = u - i
-            flat = (i[:, None, :] + g.offsets[None]) @ g.strides  # (nf, 2^d)
-            wc = np.prod(np.where(g.offsets[None] == 1, w[:, None, :], 1.0 - w[:, None, :]), axis=2)
-            vals = np.einsum("fc,fcm->fm", wc, g.values[flat])
-            vals[~ok] = np.nan
-            C[:, g.muscles] = vals
-        return C, inside
+        """Vectorised :meth:`knee_coefficients`: C (n_frames, n), inside (n_frames,)."""
+        lk = self.lookup_batch(Y)
+        return lk.coefficients_m, lk.inside
 
     def epsilon(self, y: np.ndarray) -> tuple[np.ndarray, np.ndarray, bool]:
         """ε⁺, ε⁻ (n,) at ``y`` (eq. 9 on the interpolated coefficients) and inside."""
@@ -228,14 +273,46 @@ class CoefficientTables:
         return ep, en, inside
 
 
+@dataclass(frozen=True)
+class TableLookup:
+    """Interpolated table values at one pose (or a leading frame axis for a batch).
+
+    Attributes
+    ----------
+    coefficients_m : (n,) float
+        Knee muscle coefficients C_i.
+    unit_force : (n, 3) float
+        Load on tibia + foot per newton of muscle tension (tibia coupler frame).
+    unit_moment_m : (n, 3) float
+        Its moment about the coupler origin per newton.
+    patella_moment_m : (n,) float
+        Moment about the patellofemoral axis on the patella per newton (quadriceps).
+    ligament_force, ligament_moment_m : (3,) float
+        The patellar ligament's pull on the tibia per newton, and its moment.
+    ligament_patella_moment_m : float
+        The ligament's moment about the patellofemoral axis per newton.
+    inside : bool
+    """
+
+    coefficients_m: np.ndarray
+    unit_force: np.ndarray
+    unit_moment_m: np.ndarray
+    patella_moment_m: np.ndarray
+    ligament_force: np.ndarray
+    ligament_moment_m: np.ndarray
+    ligament_patella_moment_m: float
+    inside: bool
+
+
 def build_tables(model, muscle_set, workspace: Workspace | None = None, *, progress: bool = False) -> CoefficientTables:
     """Compute the knee coefficients of every muscle on its dependency grid.
 
     Exact coefficients from :func:`lowlimb.muscles.moment_arms` (Jacobians through S) at
     each grid point; the coordinates a group does not depend on are held at 0.
     """
-    from .model import closure_q, create_data
-    from .muscles import moment_arms
+    from .knee import ligament_unit_load, unit_loads_exact
+    from .model import closure_q, coupling, create_data
+    from .muscles import length_gradients_q, path_state
 
     ws = workspace or Workspace.default()
     data = create_data(model)
@@ -243,6 +320,8 @@ def build_tables(model, muscle_set, workspace: Workspace | None = None, *, progr
     deps = [muscle_dependencies(m) for m in muscle_set.muscles]
     keys = sorted(set(deps), key=lambda k: (len(k), k))
     total = sum(int(np.prod([len(ws.axis(c)) for c in k])) for k in keys)
+    if progress:
+        sys.stderr.write(f"building tables: {len(keys)} groups, {total} poses\n")
     done = 0
     t0 = time.perf_counter()
     groups = []
@@ -250,18 +329,36 @@ def build_tables(model, muscle_set, workspace: Workspace | None = None, *, progr
         mus = np.array([i for i, d in enumerate(deps) if d == key])
         axes = [ws.axis(c) for c in key]
         shape = tuple(len(a) for a in axes)
-        vals = np.empty(shape + (len(mus),))
+        vals = np.empty(shape + (len(mus), N_MUSCLE_FEATURES))
         y = np.zeros(5)
         for idx in itertools.product(*[range(s) for s in shape]):
             for c, j in zip(key, idx):
                 y[JOINT_COORDINATES.index(c)] = axes[key.index(c)][j]
             q = closure_q(model, data, y)
-            C = moment_arms(model, muscle_set, data, q)
-            vals[idx] = C[mus, kidx]
+            st = path_state(model, muscle_set, data, q)
+            dl = length_gradients_q(model, muscle_set, data, q, state=st)
+            S = coupling(model, data, q, jacobians_ready=False)
+            C = -(dl @ S[:, kidx])
+            F, Mo, pm = unit_loads_exact(model, muscle_set, data, st)
+            vals[idx + (slice(None), 0)] = C[mus]
+            vals[idx + (slice(None), slice(1, 4))] = F[mus]
+            vals[idx + (slice(None), slice(4, 7))] = Mo[mus]
+            vals[idx + (slice(None), 7)] = pm[mus]
             done += 1
             if progress and (done % 200 == 0 or done == total):
                 _progress(done, total, t0)
-        groups.append(_make_group(key, mus, axes, vals))
+        groups.append(_make_group(key, mus, axes, vals, N_MUSCLE_FEATURES))
+    knee_axis = ws.axis("knee_flexion")
+    lig = np.empty((len(knee_axis), 1, N_LIGAMENT_FEATURES))
+    for j, phi in enumerate(knee_axis):
+        q = closure_q(model, data, np.array([0.0, 0.0, 0.0, phi, 0.0]))
+        import pinocchio as pin
+
+        pin.forwardKinematics(model.pin_model, data.pin_data, q)
+        pin.updateFramePlacements(model.pin_model, data.pin_data)
+        f, m_, ml = ligament_unit_load(model, data)
+        lig[j, 0, :3], lig[j, 0, 3:6], lig[j, 0, 6] = f, m_, ml
+    ligament = _make_group(("knee_flexion",), np.array([0]), [knee_axis], lig, N_LIGAMENT_FEATURES)
     if progress:
         sys.stderr.write("\n")
     return CoefficientTables(
@@ -270,6 +367,7 @@ def build_tables(model, muscle_set, workspace: Workspace | None = None, *, progr
         workspace=ws,
         model_hash=model_hash(model, muscle_set),
         groups=tuple(groups),
+        ligament=ligament,
         build_seconds=time.perf_counter() - t0,
     )
 
@@ -301,7 +399,10 @@ def save_tables(tables: CoefficientTables, path: str | Path) -> Path:
     for k, g in enumerate(tables.groups):
         for j, c in enumerate(g.coords):
             arrays[f"g{k}_axis{j}"] = g.start[j] + g.step[j] * np.arange(g.n[j])
-        arrays[f"g{k}_values"] = g.values.reshape(g.shape + (len(g.muscles),))
+        arrays[f"g{k}_values"] = g.values.reshape(g.shape + (len(g.muscles), g.n_features))
+    lg = tables.ligament
+    arrays["lig_axis0"] = lg.start[0] + lg.step[0] * np.arange(lg.n[0])
+    arrays["lig_values"] = lg.values.reshape(lg.shape + (1, lg.n_features))
     with open(path, "wb") as fh:
         np.savez(fh, **arrays)
     return path
@@ -316,20 +417,22 @@ def load_tables(path: str | Path, *, model=None, muscle_set=None) -> Coefficient
         with np.load(path, allow_pickle=False) as z:
             header = json.loads(str(z["header"]))
             arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, KeyError) as e:
+    except (OSError, ValueError, KeyError, EOFError) as e:
         raise TableError(f"{path}: not a lowlimb table file ({e})") from e
     if header.get("format") != TABLE_FORMAT or header.get("version") != TABLE_VERSION:
         raise TableError(f"{path}: format {header.get('format')!r} v{header.get('version')}, expected {TABLE_FORMAT} v{TABLE_VERSION}")
     groups = []
     for k, gd in enumerate(header["groups"]):
         axes = [arrays[f"g{k}_axis{j}"] for j in range(len(gd["coords"]))]
-        groups.append(_make_group(gd["coords"], gd["muscles"], axes, arrays[f"g{k}_values"]))
+        groups.append(_make_group(gd["coords"], gd["muscles"], axes, arrays[f"g{k}_values"], N_MUSCLE_FEATURES))
+    ligament = _make_group(("knee_flexion",), np.array([0]), [arrays["lig_axis0"]], arrays["lig_values"], N_LIGAMENT_FEATURES)
     t = CoefficientTables(
         muscle_names=tuple(header["muscle_names"]),
         areas_m2=np.asarray(header["areas_m2"], float),
         workspace=Workspace({k: tuple(v) for k, v in header["workspace_rad"].items()}),
         model_hash=header["model_hash"],
         groups=tuple(groups),
+        ligament=ligament,
         build_seconds=float(header.get("build_seconds", 0.0)),
     )
     if model is not None and muscle_set is not None:

@@ -163,7 +163,7 @@ _WRENCH_CSV_COLUMNS = (
     "force_x_n", "force_y_n", "force_z_n",
     "moment_x_nm", "moment_y_nm", "moment_z_nm",
     "point_x_m", "point_y_m", "point_z_m",
-)  # fmt: skip
+)
 _MOT_PREFIX = "ground_"
 _C3D_MODEL_OUTPUT_GROUPS = ("ANGLES", "FORCES", "MOMENTS", "POWERS", "SCALARS", "REACTIONS")
 _C3D_PLATE_LABELS = ("Fx", "Fy", "Fz", "Mx", "My", "Mz")
@@ -557,7 +557,7 @@ class Trial:
         _check_shape(
             points, "landmarks_m", (n, len(names), 3),
             f"(n, k, 3) = ({n}, {len(names)}, 3) (n frames of time_s, k landmark_names)",
-        )  # fmt: skip
+        )
         _no_inf(points, "landmarks_m")
         set_(self, "landmark_names", names)
         set_(self, "landmarks_m", _readonly(points))
@@ -590,7 +590,7 @@ class Trial:
             _check_shape(
                 emg, "emg", (None, len(emg_names)),
                 f"(n_emg, m) with m = {len(emg_names)} channels of emg_names",
-            )  # fmt: skip
+            )
             _no_inf(emg, "emg")
             if self.emg_rate_hz is None:
                 raise InputError("emg was given without emg_rate_hz; pass the EMG sampling rate in Hz")
@@ -1109,14 +1109,12 @@ def _length_scale(
 
 
 def _resample_linear(t_src: np.ndarray, values: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
-    """Linear interpolation along axis 0 of ``values`` (N, c) from ``t_src`` to ``t_dst``.
+    """Linear interpolation along axis 0 of ``values`` (N, c) from ``t_src`` (N >= 1) to ``t_dst``.
 
     Exact (bit for bit) where a destination time coincides with a source time, even next to a
     NaN; NaN outside the source span.
     """
     out = np.full((t_dst.size, values.shape[1]), np.nan)
-    if t_src.size == 0:
-        return out
     tol = 1e-9 * max(1.0, float(np.abs(t_src).max()))
     inside = (t_dst >= t_src[0] - tol) & (t_dst <= t_src[-1] + tol)
     td = t_dst[inside]
@@ -1148,7 +1146,7 @@ def _rate_from_times(time_s: np.ndarray, source: str) -> float:
 def _import_ezc3d():
     try:
         import ezc3d
-    except ImportError as e:  # pragma: no cover - ezc3d is a hard dependency of the package
+    except ImportError as e:
         raise ImportError("reading and writing C3D needs ezc3d: pip install ezc3d") from e
     return ezc3d
 
@@ -1234,7 +1232,7 @@ def _c3d_plate_wrench(
     if index.min() < 0 or index.max() >= analogs.shape[0]:
         raise InputError(
             f"{source}: FORCE_PLATFORM:CHANNEL of plate {plate} points at analog channels "
-            f"{list(index + 1)} but the file has {analogs.shape[0]}"
+            f"{[int(i) + 1 for i in index]} but the file has {analogs.shape[0]}"
         )
     corners = np.asarray(_c3d_param(params, "FORCE_PLATFORM", "CORNERS"), dtype=float)
     origin = np.asarray(_c3d_param(params, "FORCE_PLATFORM", "ORIGIN"), dtype=float)
@@ -1243,7 +1241,6 @@ def _c3d_plate_wrench(
     if origin.ndim != 2 or origin.shape[0] != 3 or origin.shape[1] <= plate:
         raise InputError(f"{source}: FORCE_PLATFORM:ORIGIN has shape {origin.shape}; expected (3, {used})")
     corners, origin = corners[:, :, plate], origin[:, plate]
-    cal = np.eye(6)
     if kind == 4:
         cal_all = np.asarray(_c3d_param(params, "FORCE_PLATFORM", "CAL_MATRIX"), dtype=float)
         if cal_all.ndim != 3 or cal_all.shape[:2] != (6, 6) or cal_all.shape[2] <= plate:
@@ -1274,7 +1271,9 @@ def _c3d_plate_wrench(
     axis_z = np.cross(axis_x, axis_y)
     axis_y = np.cross(axis_z, axis_x)
     world_R_plate = np.column_stack([v / np.linalg.norm(v) for v in (axis_x, axis_y, axis_z)])
-    raw_channels = analogs[index][:, ::per_frame].T @ cal.T  # (n, 6) at the marker frames
+    raw_channels = analogs[index][:, ::per_frame].T  # (n, 6) at the marker frames
+    if kind == 4:  # (not for type 2: a product with the identity would spread NaN across channels)
+        raw_channels = raw_channels @ cal.T
 
     def build(scale: float) -> Wrench:
         force = raw_channels[:, :3]
@@ -1331,9 +1330,7 @@ def _read_c3d(
     n = points.shape[2]
     if n == 0 or rate <= 0.0:
         raise InputError(f"{source} holds no marker frames (POINT:FRAMES = {n}, POINT:RATE = {rate})")
-    labels = _c3d_strings(params, "POINT", "LABELS", points.shape[1])
-    if len(labels) < points.shape[1]:
-        labels += [f"unlabelled_{i}" for i in range(len(labels), points.shape[1])]
+    labels = _c3d_strings(params, "POINT", "LABELS", points.shape[1])  # ezc3d checks the count
     model_outputs = {
         label for group in _C3D_MODEL_OUTPUT_GROUPS for label in _c3d_strings(params, "POINT", group)
     }
@@ -1521,10 +1518,9 @@ def _write_c3d(trial: Trial, path: Path) -> None:
     c3d.add_parameter("LOWLIMB", "METADATA", chunks)
     if "subject" in trial.metadata and isinstance(trial.metadata["subject"], str) and trial.metadata["subject"]:
         c3d.add_parameter("SUBJECTS", "NAMES", [trial.metadata["subject"]])
-    try:
-        c3d.write(str(path))
-    except (ValueError, TypeError, RuntimeError) as e:
-        raise InputError(f"{path}: ezc3d could not write the trial ({e})") from e
+    # Trial guarantees rate_hz > 0: ezc3d aborts the process (uncaught C++ exception) on a
+    # zero POINT:RATE instead of raising.
+    c3d.write(str(path))
 
 
 # --------------------------------------------------------------------------------------------
@@ -1644,6 +1640,8 @@ def _read_mot_table(path: Path) -> tuple[list[str], np.ndarray]:
         if len(cells) != len(labels):
             raise InputError(f"{source}: a data row has {len(cells)} values, expected {len(labels)} ({line[:40]!r})")
         rows.append([_parse_float(c, source, f"a value of row {number}") for c in cells])
+    if not rows:
+        raise InputError(f"{source}: no data rows after the column labels")
     if "nColumns" in header and header["nColumns"].isdigit() and int(header["nColumns"]) != len(labels):
         raise InputError(f"{source}: nColumns is {header['nColumns']} but {len(labels)} column labels follow")
     if not labels or labels[0].lower() != "time":
@@ -1947,8 +1945,10 @@ def read_trial(
         ``.trc``); it replaces any force data of ``path``.  Resampled to the marker times.
     marker_map : str, Path or MarkerMap, optional
         Renames lab markers to canonical landmarks (:func:`load_marker_map`).  With a map the
-        trial holds the mapped landmarks (and cluster markers) only, and its metadata records
-        ``side`` and ``marker_map``; without one every marker is kept under its file name.
+        trial holds the mapped landmarks only, in :data:`~lowlimb.landmarks.LANDMARKS` order,
+        then the cluster markers under their lab names, and its metadata records ``side`` and
+        ``marker_map``; without one every marker is kept under its file name (C3D model
+        outputs listed in ``POINT:ANGLES``, ``FORCES``, ... are dropped).
     side : {'right', 'left'}
         Modelled leg, used to resolve the map's ``{S}``/``{C}`` templates.
     force_plate : int, str or None

@@ -46,9 +46,10 @@ __all__ = [
 MODEL_FORMAT = "lowlimb-subject-model"
 MODEL_VERSION = 1
 #: Mass of the auxiliary bodies (rods, hinge links, patella): non-zero so that the tree's
-#: mass matrix stays positive definite; about 1e-5 of the leg's mass.
-ROD_MASS_KG = 1e-3
-_ROD_INERTIA = 1e-7
+#: mass matrix stays positive definite; ~1e-7 of the leg's mass, so they change gravity and
+#: inertia terms by < 1e-6 N·m.
+ROD_MASS_KG = 1e-6
+_ROD_INERTIA = 1e-10
 MESH_PACKAGE = "package://example-robot-data/robots/human_description/meshes"
 
 #: Independent coordinates of the fixed-pelvis model, in order, with their joints.

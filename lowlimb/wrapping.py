@@ -43,9 +43,11 @@ When to wrap (``side``)
   side counts as allowed).  Otherwise the path wraps in the sense ``side``; this is the
   same as ``phi_side > 0``.  A winding constraint cannot be continuous everywhere: the
   one place the length jumps is when Q crosses the half-plane through the axis and P
-  against ``side`` (there the path goes from straight to almost a full turn).  Muscles
-  never come near that configuration; the wrap/no-wrap transition of every case
-  (tangency) is continuous with a continuous gradient.
+  against ``side`` (there the path goes from straight to almost a full turn); a muscle
+  wrapping over a bone stays far from it.  The wrap/no-wrap transition (tangency) is
+  continuous, with a continuous gradient, for every ``side``.
+
+TLEM 1 (AnyBody's ``AnyMuscleShortestPath``) is two-sided: ``side = 0`` reproduces it.
 
 Derivatives
 -----------
@@ -54,13 +56,21 @@ surface" does not depend on P or Q), ``dL/dP = (P - t1)/|P - t1|`` and
 ``dL/dQ = (Q - t2)/|Q - t2|``.  They are computed from the path's unit direction at the
 tangent points, ``(T L2d + axis dz)/L`` with ``T`` the planar travel direction, which is
 the same vector but stays defined when an endpoint lies on the surface (``P = t1``).
-For moment arms, with ``t1`` and ``t2`` treated as points fixed on the cylinder's bone::
+For moment arms, with ``t1`` and ``t2`` treated as points fixed on the cylinder's bone
+and every ``J`` the (3, nv) translational Jacobian of a point, all expressed in one frame
+(rotate ``grad_p``, ``grad_q`` from the bone frame into it)::
 
     dL/dq = grad_p . (J_P - J_t1) + grad_q . (J_Q - J_t2)
 
 (the arc is fixed on the bone and contributes nothing to first order).  This formula
 holds unchanged when the path is not wrapped, whatever ``t1 = t2`` is, since then
-``grad_q = -grad_p``.
+``grad_q = -grad_p``; so a caller never needs the direction of a possibly zero-length
+segment such as ``t1 -> t2``.
+
+Cost
+----
+:func:`wrap` is closed form in plain Python floats: about 6 us a call (CPython 3.11,
+x86-64), most of it building the result; :func:`wrap_batch` about 0.5 us a pair.
 
 The cylinder is treated as infinitely long: :attr:`Cylinder.length_m` is kept for
 drawing and bookkeeping only.
@@ -258,7 +268,8 @@ class WrapResult:
     inside : bool
         True when P or Q is inside the cylinder (2-D distance to the axis < radius).
         The path is then the straight segment (``wrapped`` is False): a flag for the
-        caller, never NaN.
+        caller, never NaN.  A point entering the cylinder is a modelling or pose error,
+        and the fallback is not continuous with the wrapped path.
     length_m : float, m
         Total path length from P to Q.
     t1, t2 : (3,) float, m
@@ -456,8 +467,8 @@ def wrap(cyl: Cylinder, p, q) -> WrapResult:
 
     Notes
     -----
-    Closed form in plain floats: about 4 us a call (see the module docstring for the
-    geometry and the rule for ``side``).
+    See the module docstring for the geometry, the rule for ``side`` and the moment-arm
+    formula.
     """
     sol = _solve(cyl, p, q)
     if sol[0]:

@@ -1,0 +1,658 @@
+"""Online estimation (SGM) and the full dynamic model (FDM) — paper §2.3–2.4.
+
+SGM, the real-time path (:class:`Estimator`): landmarks + the foot wrench → coordinates →
+τ_Mus = −(τ_G + τ_Ext) on the knee (eqs. 11–13, Pinocchio's generalized gravity and the
+foot's joint Jacobian, mapped through the closed chain's S) → ε from the tables (eq. 9 on
+interpolated coefficients) → F = ε τ_Mus (eq. 10) → knee ligament and contact forces from
+the tibia's free-body diagram (:mod:`lowlimb.knee`).  :meth:`Estimator.step` never raises on
+bad data: it returns an :class:`Estimate` with a status.  :meth:`Estimator.run` is the
+vectorised whole-trial version: the same quantities with the knee generalized forces
+written as virtual work about the instantaneous centre (τ = a·Σ(c − ICR) × W + …), which
+equals the Pinocchio path (tests check it) and costs a few numpy operations per trial.
+
+FDM, the reference (:func:`run_fdm`): velocities and accelerations by local cubic fits,
+closed-chain inverse dynamics with inertia (τ_I), exact moment arms at each frame (no
+tables), muscle forces by numerical optimisation of Σσ² with F ≥ 0, and the same knee
+free-body diagram including the segments' inertial forces.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import pinocchio as pin
+
+from . import fourbar as fbk
+from .distribution import distribute_qp, epsilon
+from .errors import ConvergenceError, InputError, LowLimbError
+from .kinematics import LandmarkChecker, coordinates_from_landmarks, frame_offsets
+from .knee import KneeForces, knee_geometry, ligament_unit_load, solve_knee, unit_loads_exact
+from .landmarks import LANDMARKS
+from .model import closure_q, coupling, create_data, inverse_dynamics
+from .muscles import length_gradients_q, path_state
+
+__all__ = ["STATUSES", "Estimate", "TrialEstimate", "Estimator", "run_fdm", "quasi_static_index"]
+
+#: Status codes of an estimate.
+STATUSES = (
+    "ok",
+    "missing_landmarks",
+    "implausible_landmarks",
+    "bad_wrench",
+    "outside_workspace",
+    "closure_failed",
+    "no_tension_only_solution",
+    "no_muscle_for_moment",
+)
+
+GRAVITY = np.array([0.0, 0.0, -9.81])
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """One frame's estimate.  Quantities that could not be computed are NaN and ``status``
+    says why (``"ok"`` when everything is valid).
+
+    Attributes
+    ----------
+    time_s : float
+    status : str
+        One of :data:`STATUSES`.
+    y : (5,) float, rad
+        hip flexion, adduction, rotation, knee flexion, ankle flexion.
+    tau_knee_nm : float
+        Generalized muscle force on the knee coordinate, τ_Mus (flexion positive).
+    forces_n : (n_muscles,) float
+    acl_n, pcl_n, contact_n, patellar_ligament_n : float
+    resultant_n : (3,) float
+        Resultant femur-on-tibia force, tibia coupler frame.
+    moment_residual_nm : float
+        ICR moment balance of the free body (eq. 11 consistency).
+    """
+
+    time_s: float
+    status: str
+    y: np.ndarray
+    tau_knee_nm: float
+    forces_n: np.ndarray
+    acl_n: float
+    pcl_n: float
+    contact_n: float
+    patellar_ligament_n: float
+    resultant_n: np.ndarray
+    moment_residual_nm: float
+
+
+@dataclass(frozen=True)
+class TrialEstimate:
+    """A whole trial's estimates, time on axis 0.
+
+    Attributes
+    ----------
+    time_s : (n,)
+    status : (n,) str array
+    y : (n, 5) rad
+    tau_knee_nm : (n,)
+    forces_n : (n, n_muscles)
+    acl_n, pcl_n, contact_n, patellar_ligament_n : (n,)
+    resultant_n : (n, 3)
+    moment_residual_nm : (n,)
+    muscle_names : tuple[str, ...]
+    model : str
+        ``"sgm"`` or ``"fdm"``.
+    tau_inertia_nm : (n,)
+        τ_I on the knee (FDM; zeros for the SGM).
+    """
+
+    time_s: np.ndarray
+    status: np.ndarray
+    y: np.ndarray
+    tau_knee_nm: np.ndarray
+    forces_n: np.ndarray
+    acl_n: np.ndarray
+    pcl_n: np.ndarray
+    contact_n: np.ndarray
+    patellar_ligament_n: np.ndarray
+    resultant_n: np.ndarray
+    moment_residual_nm: np.ndarray
+    muscle_names: tuple
+    model: str
+    tau_inertia_nm: np.ndarray = None
+    notes: dict = field(default_factory=dict)
+
+    @property
+    def n_frames(self) -> int:
+        return len(self.time_s)
+
+    def force(self, muscle: str) -> np.ndarray:
+        try:
+            return self.forces_n[:, self.muscle_names.index(muscle)]
+        except ValueError:
+            raise InputError(f"unknown muscle {muscle!r} (have: {', '.join(self.muscle_names)})") from None
+
+    def columns(self) -> dict:
+        """The ``lowlimb estimate`` CSV columns (name → (n,) array)."""
+        cols = {"time_s": self.time_s}
+        for j, name in enumerate(("hip_flexion", "hip_adduction", "hip_rotation", "knee_flexion", "ankle_flexion")):
+            cols[f"q_{name}_rad"] = self.y[:, j]
+        cols["tau_knee_nm"] = self.tau_knee_nm
+        for j, name in enumerate(self.muscle_names):
+            cols[f"F_{name}_n"] = self.forces_n[:, j]
+        cols["F_acl_n"] = self.acl_n
+        cols["F_pcl_n"] = self.pcl_n
+        cols["F_contact_n"] = self.contact_n
+        cols["F_patellar_ligament_n"] = self.patellar_ligament_n
+        cols["status"] = self.status
+        return cols
+
+    def write_csv(self, path) -> None:
+        cols = self.columns()
+        names = list(cols)
+        with open(path, "w", encoding="utf-8") as fh:
+            fh.write(",".join(names) + "\n")
+            for i in range(self.n_frames):
+                row = []
+                for k in names:
+                    v = cols[k][i]
+                    row.append(str(v) if k == "status" else ("" if not np.isfinite(v) else repr(float(v))))
+                fh.write(",".join(row) + "\n")
+
+
+def _nan_estimate(t: float, status: str, n: int, y=None) -> Estimate:
+    nan = float("nan")
+    return Estimate(t, status, np.full(5, nan) if y is None else y, nan, np.full(n, nan), nan, nan, nan, nan,
+                    np.full(3, nan), nan)
+
+
+class Estimator:
+    """The real-time quasi-static estimator (SGM) of one subject.
+
+    Built once from a floating-base model (the pelvis pose comes from the landmarks), a
+    muscle set and its coefficient tables; :meth:`step` then runs frame by frame.  The
+    workspace (Pinocchio data, buffers) is owned here: one estimator per thread.
+    """
+
+    def __init__(self, model, muscle_set, tables, *, landmark_tolerance_m: float = 0.025):
+        if not model.floating:
+            raise InputError("the estimator needs a floating-base model: load_model(..., floating=True)")
+        tables.check_model(model, muscle_set)
+        self.model = model
+        self.muscle_set = muscle_set
+        self.tables = tables
+        self.data = create_data(model)
+        self.checker = LandmarkChecker(model, tolerance_m=landmark_tolerance_m)
+        self._offsets = frame_offsets(model.subject)
+        self.n_muscles = len(muscle_set.muscles)
+        self.areas = muscle_set.areas_m2
+        subj = model.subject
+        self._foot_joint = model.pin_model.frames[model.frame_id["foot"]].parentJoint
+        self._tibia_fid = model.frame_id["tibia"]
+        self._ref = subj.knee.plane_M_tibia_ref
+        self._phi_range = (tables.workspace.limits["knee_flexion"][0], tables.workspace.limits["knee_flexion"][1])
+        self._masses = {
+            "tibia": (subj.segments["tibia"].mass_kg, subj.segments["tibia"].com_m),
+            "foot": (subj.segments["foot"].mass_kg, subj.segments["foot"].com_m),
+        }
+
+    # ---------------------------------------------------------------------------------
+    def step(self, landmarks_m, force_n, moment_nm, point_m, *, time_s: float = 0.0) -> Estimate:
+        """Estimate one frame.
+
+        Parameters
+        ----------
+        landmarks_m : (16, 3) float
+            Canonical landmarks (:data:`lowlimb.landmarks.LANDMARKS` order), world, m.
+        force_n, moment_nm : (3,) float
+            External wrench on the foot (world), the moment about ``point_m``.
+        point_m : (3,) float
+
+        Returns
+        -------
+        Estimate — never raises for bad data; see ``status``.
+        """
+        n = self.n_muscles
+        try:
+            lm = np.asarray(landmarks_m, dtype=float)
+            f = np.asarray(force_n, dtype=float)
+            mo = np.asarray(moment_nm, dtype=float)
+            pt = np.asarray(point_m, dtype=float)
+        except (TypeError, ValueError):
+            return _nan_estimate(time_s, "bad_wrench", n)
+        if lm.shape != (len(LANDMARKS), 3):
+            return _nan_estimate(time_s, "missing_landmarks", n)
+        if f.shape != (3,) or mo.shape != (3,) or pt.shape != (3,) or not (
+            np.isfinite(f).all() and np.isfinite(mo).all() and np.isfinite(pt).all()
+        ):
+            return _nan_estimate(time_s, "bad_wrench", n)
+        lm1 = lm[None]
+        missing, implausible = self.checker.check(lm1)
+        if missing[0]:
+            return _nan_estimate(time_s, "missing_landmarks", n)
+        if implausible[0]:
+            return _nan_estimate(time_s, "implausible_landmarks", n)
+        kin = coordinates_from_landmarks(self.model, lm1, offsets=self._offsets)
+        y = kin.y[0]
+        lk = self.tables.lookup(y)
+        if not lk.inside or not np.all(np.isfinite(y)):
+            return _nan_estimate(time_s, "outside_workspace", n, y)
+        try:
+            base = np.concatenate([kin.pelvis_p_m[0], pin.Quaternion(kin.pelvis_R[0]).coeffs()])
+            q = closure_q(self.model, self.data, y, base_q=base, polish=False)
+        except LowLimbError:
+            return _nan_estimate(time_s, "closure_failed", n, y)
+        tau, world_R_c, world_o_c = self._tau_knee(q, f, mo, pt)
+        return self._finish(time_s, y, tau, lk, world_R_c, world_o_c, f, mo, pt)
+
+    def _tau_knee(self, q, f, mo, pt):
+        """τ_Mus on the knee = −(τ_G + τ_Ext) from Pinocchio (gravity, foot Jacobian, S)."""
+        model, data = self.model, self.data
+        pm, pd = model.pin_model, data.pin_data
+        g = pin.computeGeneralizedGravity(pm, pd, q)
+        J = pin.computeJointJacobian(pm, pd, q, self._foot_joint)
+        sk = _knee_column(model, data, q)
+        kv = model.knee_v
+        oMi = pd.oMi[self._foot_joint]
+        R = oMi.rotation
+        m_o = mo + np.cross(pt - oMi.translation, f)
+        tq_ext = J[:3].T @ (R.T @ f) + J[3:].T @ (R.T @ m_o)
+        tau_g = -(sk @ g[kv])
+        tau_e = sk @ tq_ext[kv]
+        oMt = pd.oMi[pm.frames[self._tibia_fid].parentJoint] * pm.frames[self._tibia_fid].placement
+        world_R_c = oMt.rotation @ self._ref.rotation.T
+        world_o_c = oMt.translation - world_R_c @ self._ref.translation_m
+        return -(tau_g + tau_e), world_R_c, world_o_c
+
+    def _finish(self, time_s, y, tau, lk, world_R_c, world_o_c, f, mo, pt) -> Estimate:
+        n = self.n_muscles
+        ep, en = epsilon(lk.coefficients_m, self.areas)
+        eps = ep if tau >= 0 else en
+        if not np.any(eps != 0) and abs(tau) > 0:
+            return _nan_estimate(time_s, "no_muscle_for_moment", n, y)
+        F = eps * tau
+        kf = self._knee_fbd(y[3], F, lk, world_R_c, world_o_c, f, mo, pt)
+        status = "ok" if kf.admissible else "no_tension_only_solution"
+        return Estimate(time_s, status, y, float(tau), F, kf.acl_n, kf.pcl_n, kf.contact_n, kf.patellar_ligament_n,
+                        kf.resultant_n, kf.moment_residual_nm)
+
+    def _knee_fbd(self, phi, F, lk, world_R_c, world_o_c, f, mo, pt, inertial=None) -> KneeForces:
+        # known loads on tibia + foot in the coupler frame, moment about the coupler origin
+        Rt = world_R_c.T
+        t_pl = -float(F @ lk.patella_moment_m) / lk.ligament_patella_moment_m
+        force = F @ lk.unit_force + t_pl * lk.ligament_force
+        moment = F @ lk.unit_moment_m + t_pl * lk.ligament_moment_m
+        # external wrench
+        fe = Rt @ f
+        force = force + fe
+        moment = moment + Rt @ mo + np.cross(Rt @ (pt - world_o_c), fe)
+        # gravity of tibia and foot (coupler frame CoM positions from the model kinematics)
+        for w_c, p_c in self._gravity_loads(world_R_c, world_o_c):
+            force = force + w_c
+            moment = moment + np.cross(p_c, w_c)
+        geom = knee_geometry(self.model.subject, phi)
+        return solve_knee(geom, force, moment, t_pl)
+
+    def _gravity_loads(self, world_R_c, world_o_c):
+        pd = self.data.pin_data
+        pm = self.model.pin_model
+        out = []
+        Rt = world_R_c.T
+        for seg in ("tibia", "foot"):
+            m, com = self._masses[seg]
+            fid = self.model.frame_id[seg]
+            oMf = pd.oMi[pm.frames[fid].parentJoint] * pm.frames[fid].placement
+            c_w = oMf.act(com)
+            out.append((Rt @ (m * GRAVITY), Rt @ (c_w - world_o_c)))
+        return out
+
+    # ---------------------------------------------------------------------------------
+    def run(self, trial) -> TrialEstimate:
+        """The SGM over a whole trial, vectorised (same results as :meth:`step` per frame)."""
+        lm, f, mo, pt = _trial_arrays(trial)
+        return self.run_arrays(trial.time_s, lm, f, mo, pt)
+
+    def run_arrays(self, time_s, lm, f, mo, pt) -> TrialEstimate:
+        """:meth:`run` on raw arrays: landmarks (n, 16, 3), wrench (n, 3) ×3."""
+        model = self.model
+        subj = model.subject
+        nf = lm.shape[0]
+        n = self.n_muscles
+        status = np.full(nf, "ok", dtype=object)
+        missing, implausible = self.checker.check(lm)
+        bad_w = ~(np.isfinite(f).all(axis=1) & np.isfinite(mo).all(axis=1) & np.isfinite(pt).all(axis=1))
+        kin = coordinates_from_landmarks(model, lm, offsets=self._offsets)
+        y = kin.y
+        lk = self.tables.lookup_batch(np.nan_to_num(y, nan=1e9))
+        fr = kin.frames
+        # model-consistent tibia/foot kinematics from the femur frame and y
+        four = subj.knee.fourbar
+        phi = np.where(lk.inside, y[:, 3], 0.0)
+        R2, p2 = fbk.coupler_pose(four, phi, check=False)
+        K = subj.knee.femur_M_plane
+        Rc_f = np.zeros((nf, 3, 3))
+        Rc_f[:, :2, :2] = R2
+        Rc_f[:, 2, 2] = 1.0
+        femur_R_c = np.einsum("ij,njk->nik", K.rotation, Rc_f)
+        femur_o_c = np.einsum("ij,nj->ni", K.rotation[:, :2], p2) + K.translation_m
+        world_R_c = np.einsum("nij,njk->nik", fr.femur_R, femur_R_c)
+        world_o_c = np.einsum("nij,nj->ni", fr.femur_R, femur_o_c) + fr.femur_p
+        ref = subj.knee.plane_M_tibia_ref
+        world_R_t = np.einsum("nij,jk->nik", world_R_c, ref.rotation)
+        world_p_t = np.einsum("nij,j->ni", world_R_c, ref.translation_m) + world_o_c
+        # foot: tibia_M_foot(θ) = F0 R(a_loc, θ) with translation about the ankle centre
+        ank = subj.ankle
+        F0 = ank.tibia_M_foot_ref
+        a_loc = F0.rotation.T @ ank.axis_tibia
+        th = np.where(lk.inside, y[:, 4], 0.0)
+        Ra = _rodrigues(a_loc, th)
+        t_R_f = np.einsum("ij,njk->nik", F0.rotation, Ra)
+        ajc_in_foot = F0.inverse().act(ank.point_tibia_m)
+        t_p_f = ank.point_tibia_m - np.einsum("nij,j->ni", t_R_f, ajc_in_foot)
+        world_R_f = np.einsum("nij,njk->nik", world_R_t, t_R_f)
+        world_p_f = np.einsum("nij,nj->ni", world_R_t, t_p_f) + world_p_t
+        # knee axis and ICR in the world
+        a_w = world_R_c[:, :, 2]
+        icr_c = np.zeros((nf, 3))
+        geoms = _knee_geometry_batch(subj, phi)
+        icr_c[:, :2] = geoms["icr"]
+        icr_w = np.einsum("nij,nj->ni", world_R_c, icr_c) + world_o_c
+        # gravity + external generalized force on the knee, virtual work about the ICR
+        mt, ct = self._masses["tibia"]
+        mf, cf = self._masses["foot"]
+        ct_w = np.einsum("nij,j->ni", world_R_t, ct) + world_p_t
+        cf_w = np.einsum("nij,j->ni", world_R_f, cf) + world_p_f
+        Wt, Wf = mt * GRAVITY, mf * GRAVITY
+        m_ext = mo + np.cross(pt - icr_w, f)
+        tau_g = np.einsum("ni,ni->n", a_w, np.cross(ct_w - icr_w, Wt) + np.cross(cf_w - icr_w, Wf))
+        tau_e = np.einsum("ni,ni->n", a_w, m_ext)
+        tau = -(tau_g + tau_e)
+        ep, en = epsilon(lk.coefficients_m, self.areas)
+        eps = np.where((tau >= 0)[:, None], ep, en)
+        F = eps * tau[:, None]
+        # knee FBD, vectorised
+        t_pl = -np.einsum("nm,nm->n", F, lk.patella_moment_m) / lk.ligament_patella_moment_m
+        force = np.einsum("nm,nmk->nk", F, lk.unit_force) + t_pl[:, None] * lk.ligament_force
+        moment = np.einsum("nm,nmk->nk", F, lk.unit_moment_m) + t_pl[:, None] * lk.ligament_moment_m
+        Rt = np.transpose(world_R_c, (0, 2, 1))
+        fe = np.einsum("nij,nj->ni", Rt, f)
+        force += fe
+        moment += np.einsum("nij,nj->ni", Rt, mo) + np.cross(np.einsum("nij,nj->ni", Rt, pt - world_o_c), fe)
+        for W, c_w in ((Wt, ct_w), (Wf, cf_w)):
+            w_c = np.einsum("nij,j->ni", Rt, W)
+            force += w_c
+            moment += np.cross(np.einsum("nij,nj->ni", Rt, c_w - world_o_c), w_c)
+        kn = _solve_knee_batch(geoms, force, moment)
+        # statuses, in order of precedence
+        no_muscle = ~np.any(eps != 0, axis=1) & (tau != 0)
+        status[~kn["admissible"]] = "no_tension_only_solution"
+        status[no_muscle] = "no_muscle_for_moment"
+        status[~lk.inside] = "outside_workspace"
+        status[bad_w] = "bad_wrench"
+        status[implausible] = "implausible_landmarks"
+        status[missing] = "missing_landmarks"
+        bad = np.isin(status, ["ok", "no_tension_only_solution"], invert=True)
+        out = dict(tau=tau, F=F, acl=kn["acl"], pcl=kn["pcl"], contact=kn["contact"], tpl=t_pl, res=-force, mres=kn["m_icr"])
+        for k, v in out.items():
+            v = np.array(v, dtype=float)
+            v[bad] = np.nan
+            out[k] = v
+        yy = y.copy()
+        yy[missing] = np.nan
+        return TrialEstimate(
+            time_s=np.asarray(time_s, float), status=status.astype(str), y=yy, tau_knee_nm=out["tau"], forces_n=out["F"],
+            acl_n=out["acl"], pcl_n=out["pcl"], contact_n=out["contact"], patellar_ligament_n=out["tpl"],
+            resultant_n=out["res"], moment_residual_nm=out["mres"], muscle_names=self.muscle_set.names, model="sgm",
+            tau_inertia_nm=np.zeros(nf),
+        )
+
+
+def _knee_column(model, data, q):
+    """∂q/∂φ on the knee-loop joints from Pinocchio's constraint Jacobians."""
+    from .model import knee_coupling
+
+    return knee_coupling(model, data, q)
+
+
+def _rodrigues(a, th):
+    c, s = np.cos(th), np.sin(th)
+    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    return np.eye(3)[None] + s[:, None, None] * K[None] + (1.0 - c)[:, None, None] * (K @ K)[None]
+
+
+def _knee_geometry_batch(subject, phi):
+    four = subject.knee.fourbar
+    R, p = fbk.coupler_pose(four, phi, check=False)
+    Rt = np.transpose(R, (0, 2, 1))
+    af = np.einsum("nij,nj->ni", Rt, four.acl_femur_m - p)
+    pf = np.einsum("nij,nj->ni", Rt, four.pcl_femur_m - p)
+    at, pt = four.acl_tibia_m, four.pcl_tibia_m
+    ua = (af - at) / np.linalg.norm(af - at, axis=1)[:, None]
+    up = (pf - pt) / np.linalg.norm(pf - pt, axis=1)[:, None]
+    # ICR: at + s ua = pt + r up
+    det = ua[:, 0] * (-up[:, 1]) - (-up[:, 0]) * ua[:, 1]
+    rhs = pt - at
+    s = (rhs[0] * (-up[:, 1]) - (-up[:, 0]) * rhs[1]) / det
+    icr = at + s[:, None] * ua
+    ey = subject.knee.plane_M_tibia_ref.rotation[:, 1]
+    nrm = -ey[:2] / np.linalg.norm(ey[:2])
+    return {"ua": ua, "up": up, "icr": icr, "n": nrm}
+
+
+def _solve_knee_batch(geoms, force, moment):
+    f2 = force[:, :2]
+    icr = geoms["icr"]
+    m_icr = moment[:, 2] - (icr[:, 0] * force[:, 1] - icr[:, 1] * force[:, 0])
+    n = geoms["n"]
+    out = {}
+    sols = {}
+    for which in ("ua", "up"):
+        u = geoms[which]
+        det = u[:, 0] * n[1] - n[0] * u[:, 1]
+        t = (-f2[:, 0] * n[1] + n[0] * f2[:, 1]) / det
+        nn = (u[:, 0] * (-f2[:, 1]) - (-f2[:, 0]) * u[:, 1]) / det
+        sols[which] = (t, nn)
+    ta, na = sols["ua"]
+    tp, npp = sols["up"]
+    acl_ok = (ta >= -1e-9) & (na >= -1e-9)
+    pcl_ok = (tp >= -1e-9) & (npp >= -1e-9) & ~acl_ok
+    out["acl"] = np.where(acl_ok, np.maximum(ta, 0.0), np.where(pcl_ok, 0.0, np.maximum(ta, 0.0) * (ta >= 0)))
+    out["pcl"] = np.where(pcl_ok, np.maximum(tp, 0.0), np.where(acl_ok, 0.0, np.maximum(tp, 0.0) * (ta < 0)))
+    out["contact"] = np.where(acl_ok, np.maximum(na, 0.0), np.where(pcl_ok, np.maximum(npp, 0.0), np.maximum(np.where(ta >= 0, na, npp), 0.0)))
+    out["admissible"] = acl_ok | pcl_ok
+    out["m_icr"] = m_icr
+    return out
+
+
+def _trial_arrays(trial):
+    names = tuple(trial.landmark_names)
+    missing = [n for n in LANDMARKS if n not in names]
+    if missing:
+        raise InputError(
+            f"trial lacks landmarks {', '.join(missing)} (has: {', '.join(names)}); "
+            "map the lab's names with --marker-map"
+        )
+    lm = trial.select(list(LANDMARKS))
+    if not trial.has_wrench:
+        raise InputError("trial has no foot wrench (force_n/moment_nm/point_m); give --forces or a force plate")
+    return lm, np.asarray(trial.force_n, float), np.asarray(trial.moment_nm, float), np.asarray(trial.point_m, float)
+
+
+def quasi_static_index(model, y: np.ndarray, rate_hz: float, *, window: int = 11) -> float:
+    """Ratio of the knee's inertial generalized force to its gravity one, 95th percentile
+    over the trial — the measure ``lowlimb estimate`` uses to warn that the SGM's
+    quasi-static assumption is doubtful (above 0.05)."""
+    from .derivatives import local_cubic_fit
+
+    fit = local_cubic_fit(np.asarray(y, float), rate_hz, window=window)
+    del model
+    return float(np.nanpercentile(np.abs(fit.acceleration[:, 3]), 95) / 9.81)
+
+
+# --------------------------------------------------------------------------------------
+# FDM
+# --------------------------------------------------------------------------------------
+
+
+def _base_motion(R, p, rate_hz, window):
+    """Pinocchio free-flyer velocities and accelerations (LOCAL) from a pose trajectory."""
+    from .derivatives import local_cubic_fit
+
+    fp = local_cubic_fit(p, rate_hz, window=window)
+    fR = local_cubic_fit(R.reshape(len(R), 9), rate_hz, window=window)
+    Rd = fR.velocity.reshape(-1, 3, 3)
+    Rdd = fR.acceleration.reshape(-1, 3, 3)
+    W = np.einsum("nij,nkj->nik", Rd, R)  # Ṙ Rᵀ ≈ [ω]
+    w = 0.5 * np.stack([W[:, 2, 1] - W[:, 1, 2], W[:, 0, 2] - W[:, 2, 0], W[:, 1, 0] - W[:, 0, 1]], axis=1)
+    A = np.einsum("nij,nkj->nik", Rdd, R)  # R̈ Rᵀ = [α] + [ω]²
+    alpha = 0.5 * np.stack([A[:, 2, 1] - A[:, 1, 2], A[:, 0, 2] - A[:, 2, 0], A[:, 1, 0] - A[:, 0, 1]], axis=1)
+    Rt = np.transpose(R, (0, 2, 1))
+    v_l = np.einsum("nij,nj->ni", Rt, fp.velocity)
+    w_l = np.einsum("nij,nj->ni", Rt, w)
+    a_l = np.einsum("nij,nj->ni", Rt, fp.acceleration) - np.cross(w_l, v_l)
+    al_l = np.einsum("nij,nj->ni", Rt, alpha)
+    return np.concatenate([v_l, w_l], axis=1), np.concatenate([a_l, al_l], axis=1)
+
+
+def run_fdm(
+    model,
+    muscle_set,
+    trial,
+    *,
+    window: int = 11,
+    inertia: bool = True,
+    coordinates: tuple[str, ...] = ("knee_flexion",),
+) -> TrialEstimate:
+    """The full dynamic model over a trial (the offline reference).
+
+    Parameters
+    ----------
+    window : int
+        Local cubic fit window (samples, odd) for velocities and accelerations.
+    inertia : bool
+        Include τ_I and the segments' inertial forces (False: the quasi-static problem
+        solved with exact moment arms — equal to the SGM up to table interpolation).
+    coordinates : tuple of str
+        Coordinates whose generalized muscle force the optimisation must produce
+        (``("knee_flexion",)``, or e.g. ``("hip_flexion", "knee_flexion", "ankle_flexion")``).
+    """
+    from .derivatives import local_cubic_fit
+
+    if not model.floating:
+        raise InputError("run_fdm needs a floating-base model: load_model(..., floating=True)")
+    lm, f, mo, pt = _trial_arrays(trial)
+    nf = lm.shape[0]
+    n = len(muscle_set.muscles)
+    data = create_data(model)
+    pm, pd = model.pin_model, data.pin_data
+    checker = LandmarkChecker(model)
+    missing, implausible = checker.check(lm)
+    kin = coordinates_from_landmarks(model, lm)
+    y = kin.y
+    rate = trial.rate_hz
+    if inertia:
+        fit = local_cubic_fit(y, rate, window=window)
+        yd, ydd = fit.velocity, fit.acceleration
+        vb, ab = _base_motion(kin.pelvis_R, kin.pelvis_p_m, rate, window)
+    else:
+        yd = ydd = np.zeros_like(y)
+        vb = ab = np.zeros((nf, 6))
+    cidx = [model.coordinate_index(c) for c in coordinates]
+    kidx = model.knee_index
+    res = {k: np.full(nf, np.nan) for k in ("tau", "ti", "acl", "pcl", "contact", "tpl", "mres")}
+    F_all = np.full((nf, n), np.nan)
+    R_all = np.full((nf, 3), np.nan)
+    status = np.full(nf, "ok", dtype=object)
+    subj = model.subject
+    masses = {s: (subj.segments[s].mass_kg, subj.segments[s].com_m) for s in ("tibia", "foot")}
+    for i in range(nf):
+        if missing[i]:
+            status[i] = "missing_landmarks"
+            continue
+        if implausible[i]:
+            status[i] = "implausible_landmarks"
+            continue
+        if not (np.isfinite(yd[i]).all() and np.isfinite(ydd[i]).all() and np.isfinite(vb[i]).all()):
+            status[i] = "missing_landmarks"
+            continue
+        base = np.concatenate([kin.pelvis_p_m[i], pin.Quaternion(kin.pelvis_R[i]).coeffs()])
+        try:
+            q = closure_q(model, data, y[i], base_q=base).copy()
+        except LowLimbError:
+            status[i] = "closure_failed"
+            continue
+        ydot = np.concatenate([vb[i], yd[i]])
+        yddot = np.concatenate([ab[i], ydd[i]])
+        tau_id, v, a = inverse_dynamics(model, data, q, ydot, yddot)  # Sᵀ(Mq̈ + b) incl. gravity
+        S = coupling(model, data, q).copy()
+        # external generalized force
+        jf = pm.frames[model.frame_id["foot"]].parentJoint
+        J = pin.computeJointJacobian(pm, pd, q, jf)
+        oMi = pd.oMi[jf]
+        m_o = mo[i] + np.cross(pt[i] - oMi.translation, f[i])
+        tq_ext = J[:3].T @ (oMi.rotation.T @ f[i]) + J[3:].T @ (oMi.rotation.T @ m_o)
+        tau_ext = S.T @ tq_ext
+        tau_mus = tau_id - tau_ext  # eq. 1: τ_Mus = −(τ_I + τ_G + τ_Ext)
+        g = pin.computeGeneralizedGravity(pm, pd, q)
+        tau_i = -(tau_id - S.T @ g)
+        st = path_state(model, muscle_set, data, q)
+        dl = length_gradients_q(model, muscle_set, data, q, state=st)
+        S = coupling(model, data, q).copy()
+        C = -(dl @ S)  # (n, ny)
+        try:
+            qp = distribute_qp(C[:, cidx].T, muscle_set.areas_m2, tau_mus[cidx])
+            F = qp.forces_n
+        except ConvergenceError:
+            status[i] = "no_muscle_for_moment"
+            continue
+        # knee FBD with inertia
+        pin.forwardKinematics(pm, pd, q, v, a)
+        pin.updateFramePlacements(pm, pd)
+        Fu, Mu, pmu = unit_loads_exact(model, muscle_set, data, st)
+        fl, ml, mlp = ligament_unit_load(model, data)
+        oMt = pd.oMf[model.frame_id["tibia"]]
+        ref = subj.knee.plane_M_tibia_ref
+        wRc = oMt.rotation @ ref.rotation.T
+        wOc = oMt.translation - wRc @ ref.translation_m
+        Rt = wRc.T
+        t_pl = -float(F @ pmu) / mlp
+        force = F @ Fu + t_pl * fl
+        moment = F @ Mu + t_pl * ml
+        fe = Rt @ f[i]
+        force += fe
+        moment += Rt @ mo[i] + np.cross(Rt @ (pt[i] - wOc), fe)
+        for seg in ("tibia", "foot"):
+            mass, com = masses[seg]
+            oMf = pd.oMf[model.frame_id[seg]]
+            c_w = oMf.act(com)
+            W = Rt @ (mass * GRAVITY)
+            force += W
+            moment += np.cross(Rt @ (c_w - wOc), W)
+        if inertia:
+            for jn in ("knee_acl_tibia", "ankle"):
+                j = model.joint_id[jn]
+                I = pm.inertias[j]
+                h = I * pd.a[j] + pd.v[j].cross(I * pd.v[j])
+                hw = pd.oMi[j].act(h)  # world, about the world origin
+                fw = -hw.linear
+                mw = -hw.angular  # about world origin
+                fc = Rt @ fw
+                force += fc
+                moment += Rt @ (mw - np.cross(wOc, fw))
+        geom = knee_geometry(subj, y[i, 3])
+        kf = solve_knee(geom, force, moment, t_pl)
+        if not kf.admissible:
+            status[i] = "no_tension_only_solution"
+        res["tau"][i] = tau_mus[kidx]
+        res["ti"][i] = tau_i[kidx]
+        res["acl"][i], res["pcl"][i], res["contact"][i] = kf.acl_n, kf.pcl_n, kf.contact_n
+        res["tpl"][i] = t_pl
+        res["mres"][i] = kf.moment_residual_nm
+        F_all[i] = F
+        R_all[i] = kf.resultant_n
+    return TrialEstimate(
+        time_s=np.asarray(trial.time_s, float), status=status.astype(str), y=y, tau_knee_nm=res["tau"], forces_n=F_all,
+        acl_n=res["acl"], pcl_n=res["pcl"], contact_n=res["contact"], patellar_ligament_n=res["tpl"],
+        resultant_n=R_all, moment_residual_nm=res["mres"], muscle_names=muscle_set.names, model="fdm",
+        tau_inertia_nm=res["ti"], notes={"window": window, "inertia": inertia, "coordinates": list(coordinates)},
+    )
