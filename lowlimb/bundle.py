@@ -1,0 +1,145 @@
+"""Subjects on disk: ``generic``, a subject folder, or a calibrated subject bundle.
+
+A *subject folder* is what ``lowlimb urdf --out DIR`` writes: ``<name>.urdf`` and its
+``<name>.json`` description.  A *subject bundle* (written by ``lowlimb calibrate`` or
+``lowlimb tables``) adds ``muscles.json`` (the resolved muscle paths), ``tables.npz`` and
+``manifest.json`` (schema version, units, the calibration report, the SHA-256 of every
+file).  :func:`load_subject` opens any of them once and checks everything; nothing is
+re-validated in the real-time loop.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from .errors import BundleError
+from .model import LimbModel, load_model
+from .muscles import MuscleSet, build_muscles, muscle_set_from_json
+from .tables import CoefficientTables, load_tables
+
+__all__ = ["SubjectHandle", "load_subject", "MANIFEST_FORMAT", "MANIFEST_VERSION", "sha256_file", "cache_dir", "generic_tables"]
+
+MANIFEST_FORMAT = "lowlimb-subject-bundle"
+MANIFEST_VERSION = 1
+
+
+@dataclass(frozen=True, eq=False)
+class SubjectHandle:
+    """A loaded subject: its model, muscle set and (when present) tables and manifest."""
+
+    model: LimbModel
+    muscle_set: MuscleSet
+    tables: CoefficientTables | None
+    manifest: dict = field(default_factory=dict)
+    path: Path | None = None
+
+    @property
+    def name(self) -> str:
+        return self.model.subject.name
+
+
+def sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def cache_dir() -> Path:
+    """Where lowlimb caches tables of the generic subject (``$LOWLIMB_CACHE`` or
+    ``~/.cache/lowlimb``); created on first use, never at import."""
+    base = os.environ.get("LOWLIMB_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "lowlimb")
+    p = Path(base)
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+def _verify_manifest(folder: Path) -> dict:
+    mpath = folder / "manifest.json"
+    try:
+        manifest = json.loads(mpath.read_text(encoding="utf-8"))
+    except json.JSONDecodeError as e:
+        raise BundleError(f"{mpath}: not valid JSON ({e}); the bundle is damaged — recalibrate") from e
+    if manifest.get("format") != MANIFEST_FORMAT:
+        raise BundleError(f"{mpath}: field 'format' is {manifest.get('format')!r}, expected {MANIFEST_FORMAT!r}")
+    if manifest.get("schema_version") != MANIFEST_VERSION:
+        raise BundleError(
+            f"{mpath}: schema_version {manifest.get('schema_version')!r}; this lowlimb reads version {MANIFEST_VERSION} — "
+            "recalibrate the subject with this version"
+        )
+    for name, digest in manifest.get("files", {}).items():
+        f = folder / name
+        if not f.exists():
+            raise BundleError(f"{folder}: file {name} listed in manifest.json is missing")
+        got = sha256_file(f)
+        if got != digest:
+            raise BundleError(
+                f"{f}: SHA-256 {got[:12]}… differs from the manifest's {digest[:12]}…; the file was changed "
+                "after calibration — recalibrate or restore it"
+            )
+    return manifest
+
+
+def load_subject(source: str | Path = "generic", *, floating: bool = True, muscle_set: str = "paper18",
+                 need_tables: bool = False) -> SubjectHandle:
+    """Open a subject.
+
+    Parameters
+    ----------
+    source : "generic", a subject folder, or a bundle folder.
+    floating : bool
+        Free-flyer pelvis (estimation) or fixed pelvis.
+    muscle_set : str
+        Muscle set spec for subjects without ``muscles.json``.
+    need_tables : bool
+        Raise if no tables are available (for the generic subject they are built once and
+        cached, see :func:`generic_tables`).
+    """
+    if str(source) == "generic":
+        model = load_model("generic", floating=floating)
+        ms = build_muscles(model.subject, muscle_set)
+        tables = generic_tables(model, ms) if need_tables else None
+        return SubjectHandle(model, ms, tables, {}, None)
+    folder = Path(source)
+    if not folder.exists():
+        raise BundleError(f"subject {folder} does not exist (give a subject folder, a bundle, or 'generic')")
+    if folder.is_file():
+        folder = folder.parent
+    manifest = _verify_manifest(folder) if (folder / "manifest.json").exists() else {}
+    model = load_model(folder, floating=floating)
+    mpath = folder / "muscles.json"
+    if mpath.exists():
+        try:
+            ms = muscle_set_from_json(json.loads(mpath.read_text(encoding="utf-8")), source=str(mpath))
+        except json.JSONDecodeError as e:
+            raise BundleError(f"{mpath}: not valid JSON ({e})") from e
+    else:
+        ms = build_muscles(model.subject, muscle_set)
+    tpath = folder / "tables.npz"
+    tables = load_tables(tpath, model=model, muscle_set=ms) if tpath.exists() else None
+    if need_tables and tables is None:
+        raise BundleError(f"{folder} has no tables.npz; build them with `lowlimb tables {folder}`")
+    return SubjectHandle(model, ms, tables, manifest, folder)
+
+
+def generic_tables(model: LimbModel, muscle_set: MuscleSet, *, progress: bool = True) -> CoefficientTables:
+    """Tables of the generic subject at the default workspace, built once and cached."""
+    from .tables import build_tables, model_hash, save_tables
+
+    h = model_hash(model, muscle_set)
+    path = cache_dir() / f"generic_{muscle_set.name}_{h[:16]}.npz"
+    if path.exists():
+        try:
+            return load_tables(path, model=model, muscle_set=muscle_set)
+        except BundleError:
+            path.unlink()
+    t = build_tables(model, muscle_set, progress=progress)
+    tmp = path.with_suffix(".tmp.npz")
+    save_tables(t, tmp)
+    os.replace(tmp, path)
+    return t

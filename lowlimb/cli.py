@@ -1,0 +1,333 @@
+"""The ``lowlimb`` command line (the application layer: the only module that may use both
+``lowlimb`` and ``calibration``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .errors import LowLimbError
+
+__all__ = ["main"]
+
+
+def _parse_range_deg(text: str) -> np.ndarray:
+    try:
+        parts = [float(x) for x in text.split(":")]
+    except ValueError:
+        raise LowLimbError(f"--knee-deg must be START:STOP:STEP in degrees (got {text!r})") from None
+    if len(parts) != 3 or parts[2] <= 0 or parts[1] < parts[0]:
+        raise LowLimbError(f"--knee-deg must be START:STOP:STEP with STOP ≥ START and STEP > 0 (got {text!r})")
+    a, b, s = parts
+    return np.arange(a, b + 1e-9, s)
+
+
+def _parse_triplet(text: str, what: str) -> np.ndarray:
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise LowLimbError(f"{what} must be three comma-separated numbers in degrees (got {text!r})") from None
+    if len(v) != 3:
+        raise LowLimbError(f"{what} must be three comma-separated numbers in degrees (got {text!r})")
+    return np.radians(v)
+
+
+# --------------------------------------------------------------------------------------
+def cmd_urdf(args) -> int:
+    from .subject import generic, make_subject
+    from .trial import read_trial
+    from .urdf import model_description, subject_urdf, write_subject_model
+
+    if args.generic or (args.mass_kg is None and args.static is None):
+        subj = generic(args.side)
+        name = "generic" if args.side == "right" else "generic_left"
+    else:
+        lm = None
+        if args.static:
+            tr = read_trial(args.static, marker_map=args.marker_map, side=args.side)
+            lm = {n: np.nanmean(tr.landmark(n), axis=0) for n in tr.landmark_names}
+        if args.mass_kg is None:
+            raise LowLimbError("--mass-kg is required for a subject (Dumas 2007 masses scale with body mass)")
+        subj = make_subject(args.mass_kg, args.height_m, args.sex, args.side, name=args.name, landmarks_m=lm)
+        name = args.name
+    path = write_subject_model(subj, args.out, name=name)
+    if args.json:
+        desc = json.loads(path.with_suffix(".json").read_text())
+        print(json.dumps({
+            "urdf": str(path),
+            "coordinates": [{"name": c["name"], "unit": c["unit"]} for c in desc["coordinates"]],
+            "floating_base_coordinates": desc["floating_base_coordinates"],
+            "closures": [{k: c[k] for k in ("name", "frame1", "frame2", "reference_frame", "rows")} for c in desc["closures"]],
+        }, indent=1))
+    else:
+        print(f"wrote {path} and {path.with_suffix('.json').name}")
+    del model_description, subject_urdf
+    return 0
+
+
+def cmd_generic(args) -> int:
+    from .subject import generic, generic_fourbar_record, synthesize_generic_fourbar
+    from .urdf import write_subject_model
+
+    r = synthesize_generic_fourbar()
+    rec = generic_fourbar_record(r)
+    print(f"generic four-bar: fit RMS {r.rms_m * 1e3:.3f} mm, max {r.max_error_m * 1e3:.3f} mm, "
+          f"ACL {r.fourbar.acl_length_m * 1e3:.1f} mm, PCL {r.fourbar.pcl_length_m * 1e3:.1f} mm")
+    if args.write:
+        here = Path(__file__).resolve().parent
+        (here / "data" / "fourbar_generic.json").write_text(json.dumps(rec, indent=1) + "\n")
+        from . import subject as subject_mod
+
+        subject_mod._generic_fourbar_record.cache_clear()
+        subject_mod.generic.cache_clear()
+        out = here.parent / "urdf"
+        p = write_subject_model(generic("right"), out, name="generic")
+        print(f"wrote lowlimb/data/fourbar_generic.json and {p}")
+    return 0
+
+
+def _subject(args, *, floating=True, need_tables=False):
+    from .bundle import load_subject
+
+    return load_subject(args.subject, floating=floating, muscle_set=getattr(args, "muscle_set", "paper18"),
+                        need_tables=need_tables)
+
+
+def cmd_muscles(args) -> int:
+    from .model import closure_q, create_data
+    from .muscles import moment_arms, muscle_lengths
+
+    h = _subject(args, floating=False)
+    m, ms = h.model, h.muscle_set
+    d = create_data(m)
+    knee = _parse_range_deg(args.knee_deg)
+    hip = _parse_triplet(args.hip_deg, "--hip-deg") if args.hip_deg else np.zeros(3)
+    ankle = math.radians(args.ankle_deg)
+    rows = []
+    for kd in knee:
+        y = np.array([hip[0], hip[1], hip[2], math.radians(kd), ankle])
+        q = closure_q(m, d, y)
+        C = moment_arms(m, ms, d, q)[:, m.knee_index]
+        L = muscle_lengths(m, ms, d, q)
+        for name, c, length in zip(ms.names, C, L):
+            rows.append((kd, name, c, length))
+    if args.csv:
+        with open(args.csv, "w", encoding="utf-8") as fh:
+            fh.write("knee_deg,muscle,moment_arm_m,length_m\n")
+            for kd, name, c, length in rows:
+                fh.write(f"{kd:g},{name},{c!r},{length!r}\n")
+        print(f"wrote {len(rows)} rows to {args.csv}")
+    else:
+        _print_moment_arm_table(ms.names, knee, np.array([r[2] for r in rows]).reshape(len(knee), -1))
+    return 0
+
+
+def _print_moment_arm_table(names, knee_deg, C):
+    print("knee moment arms (mm, flexion positive)")
+    print("knee°  " + " ".join(f"{n[:9]:>9}" for n in names))
+    for kd, row in zip(knee_deg, C):
+        print(f"{kd:5.0f}  " + " ".join(f"{1e3 * c:9.1f}" for c in row))
+
+
+def cmd_tables(args) -> int:
+    from .bundle import load_subject
+    from .tables import Workspace, build_tables, save_tables
+
+    h = load_subject(args.subject, floating=True, muscle_set=args.muscle_set)
+    ws = Workspace.default()
+    if args.knee_step_deg:
+        lim = dict(ws.limits)
+        lo, hi, _ = lim["knee_flexion"]
+        lim["knee_flexion"] = (lo, hi, math.radians(args.knee_step_deg))
+        ws = Workspace(lim)
+    t0 = time.perf_counter()
+    t = build_tables(h.model, h.muscle_set, ws, progress=True)
+    out = Path(args.out) if args.out else (Path(args.subject) / "tables.npz" if args.subject != "generic" else Path("tables.npz"))
+    save_tables(t, out)
+    print(f"tables: {t.n_values} values ({sum(g.values.nbytes for g in t.groups) / 1e6:.2f} MB) for "
+          f"{t.n_muscles} muscles, built in {time.perf_counter() - t0:.1f} s → {out}")
+    if args.subject != "generic" and out.parent == Path(args.subject):
+        print("note: a bundle's manifest lists file hashes; rerun `lowlimb calibrate` to re-sign it")
+    return 0
+
+
+def cmd_estimate(args) -> int:
+    from .estimation import Estimator, quasi_static_index, run_fdm
+    from .trial import read_trial
+
+    h = _subject(args, floating=True, need_tables=(args.model == "sgm"))
+    tr = read_trial(args.trial, forces=args.forces, marker_map=args.marker_map, side=h.model.subject.side)
+    t0 = time.perf_counter()
+    if args.model == "sgm":
+        est = Estimator(h.model, h.muscle_set, h.tables)
+        res = est.run(tr)
+        qsi = quasi_static_index(h.model, res.y, tr.rate_hz)
+        if qsi > 0.05:
+            print(f"warning: knee angular accelerations reach {qsi:.3f} g-equivalent (95th percentile |φ̈|/9.81); "
+                  "the quasi-static assumption is doubtful — compare with --model fdm", file=sys.stderr)
+    else:
+        res = run_fdm(h.model, h.muscle_set, tr, window=args.window)
+    el = time.perf_counter() - t0
+    res.write_csv(args.out)
+    ok = int(np.sum(res.status == "ok"))
+    print(f"{args.model}: {res.n_frames} frames ({ok} ok) in {el:.2f} s → {args.out}")
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from .estimation import Estimator, run_fdm
+    from .model import closure_q, create_data, load_model, tau_gravity
+    from .muscles import build_muscles, moment_arms
+    from .simulate import squat
+    from .subject import generic
+    from .distribution import distribute
+    from .tables import Workspace, build_tables
+    from .validation import icc
+
+    subj = generic("right")
+    print(f"lowlimb demo — generic subject (TLEM 1, Klein Horsman 2007): {subj.mass_kg:.0f} kg, "
+          f"{subj.height_m:.2f} m, {subj.sex}, {subj.side} leg")
+    print("\nsegment   mass kg  length m   CoM (segment frame) m")
+    for s in ("femur", "tibia", "foot"):
+        g = subj.segments[s]
+        print(f"{s:8s} {g.mass_kg:8.3f} {g.length_m:9.4f}   {np.array2string(g.com_m, precision=4)}")
+    fb = subj.knee.fourbar
+    print(f"\ncrossed four-bar: ACL {fb.acl_length_m * 1e3:.1f} mm, PCL {fb.pcl_length_m * 1e3:.1f} mm, "
+          f"femoral link {fb.femoral_link_m * 1e3:.1f} mm, tibial link {fb.tibial_link_m * 1e3:.1f} mm; "
+          f"fit to Yamaguchi–Zajac knee-centre path RMS {subj.knee.fit_rms_m * 1e3:.2f} mm (0–120°)")
+    m = load_model("generic")
+    d = create_data(m)
+    ms = build_muscles(m.subject, "paper18")
+    print("\nknee generalized gravity τ_G (eq. 12), pelvis fixed upright, hip and ankle neutral:")
+    knees = np.arange(0, 121, 15)
+    for kd in knees:
+        q = closure_q(m, d, np.array([0, 0, 0, math.radians(kd), 0]))
+        print(f"  knee {kd:3.0f}°  τ_G = {tau_gravity(m, d, q)[m.knee_index]:8.3f} N·m")
+    Cs = []
+    for kd in knees:
+        q = closure_q(m, d, np.array([0, 0, 0, math.radians(kd), 0]))
+        Cs.append(moment_arms(m, ms, d, q)[:, m.knee_index])
+    print()
+    _print_moment_arm_table(ms.names, knees, np.array(Cs))
+    F = distribute(Cs[4], ms.areas_m2, -50.0)
+    print("\nτ_Mus = −50 N·m (extension) at 60° distributed by eq. 10 with F ≥ 0 (N):")
+    print("  " + ", ".join(f"{n} {f:.1f}" for n, f in zip(ms.names, F) if f > 0))
+
+    print("\nsquat (2 cycles of 4 s to 90°, 6 kg backpack), generated by the model; SGM vs FDM:")
+    mf = load_model("generic", floating=True)
+    msf = build_muscles(mf.subject, "paper18")
+    sim = squat(mf, load_kg=6.0, cycles=1, period_s=4.0, rate_hz=100.0)
+    ws = Workspace.from_degrees(hip_flexion=(-10, 120, 10), hip_adduction=(-10, 10, 10), hip_rotation=(-10, 10, 10),
+                                knee_flexion=(0, 120, 2.5), ankle_flexion=(-30, 40, 10))
+    t0 = time.perf_counter()
+    tables = build_tables(mf, msf, ws, progress=False)
+    print(f"  tables: {tables.n_values} values built in {time.perf_counter() - t0:.1f} s")
+    est = Estimator(mf, msf, tables)
+    t0 = time.perf_counter()
+    sgm = est.run(sim.trial)
+    t_sgm = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    fdm = run_fdm(mf, msf, sim.trial)
+    t_fdm = time.perf_counter() - t0
+    n = sim.trial.n_frames
+    print(f"  SGM {n} frames in {t_sgm * 1e3:.1f} ms ({n / t_sgm:,.0f} frames/s); FDM in {t_fdm:.2f} s "
+          f"({t_fdm / n * 1e3:.2f} ms/frame)")
+    print("  muscle       FDM p95 (median) N   SGM p95 N   ICC(A,1)   SEM N")
+    ok = (sgm.status == "ok") & (fdm.status == "ok")
+    for name in ("VasLatSup", "VasMedSup", "VasInt1", "RecFem1", "BicFemCL"):
+        a, b = fdm.force(name)[ok], sgm.force(name)[ok]
+        r = icc(a, b, kind="A,1") if np.ptp(a) > 0 else None
+        print(f"  {name:10s} {np.percentile(a, 95):10.1f} ({np.median(a):7.1f}) {np.percentile(b, 95):10.1f}   "
+              f"{(r.icc if r else float('nan')):8.4f} {(r.sem if r else float('nan')):7.3f}")
+    bw = mf.subject.mass_kg * 9.81
+    print(f"  peak tibiofemoral contact {np.nanmax(fdm.contact_n):.0f} N = {np.nanmax(fdm.contact_n) / bw * 100:.0f} % BW "
+          f"(in vivo knee bend ≈ 253 % BW, Kutzner 2010); peak PCL {np.nanmax(fdm.pcl_n):.0f} N, "
+          f"peak ACL {np.nanmax(fdm.acl_n):.0f} N, peak patellar ligament {np.nanmax(fdm.patellar_ligament_n):.0f} N")
+    return 0
+
+
+def cmd_view(args) -> int:
+    from . import viewer
+
+    return viewer.view_main(args.subject, trial=args.trial, html_out=args.html, port=args.port)
+
+
+# --------------------------------------------------------------------------------------
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="lowlimb", description="Lower-limb musculoskeletal model with a crossed four-bar knee")
+    sub = p.add_subparsers(dest="cmd", required=True)
+
+    d = sub.add_parser("demo", help="the generic subject: segments, four-bar, gravity, moment arms, SGM vs FDM on a squat")
+    d.set_defaults(func=cmd_demo)
+
+    u = sub.add_parser("urdf", help="write a subject URDF (and its description) into a folder")
+    u.add_argument("--generic", action="store_true", help="the built-in generic subject")
+    u.add_argument("--mass-kg", type=float)
+    u.add_argument("--height-m", type=float)
+    u.add_argument("--sex", default="male", choices=["male", "female"])
+    u.add_argument("--side", default="right", choices=["right", "left"])
+    u.add_argument("--static", help="a static trial (C3D, TRC, NPZ, CSV) to scale from its landmarks")
+    u.add_argument("--marker-map", help="marker map (shipped name or JSON file)")
+    u.add_argument("--name", default="subject")
+    u.add_argument("--out", required=True)
+    u.add_argument("--json", action="store_true", help="print a JSON description (URDF path, coordinates, closures)")
+    u.set_defaults(func=cmd_urdf)
+
+    g = sub.add_parser("generic", help="re-synthesise the generic four-bar; --write updates the package data and urdf/")
+    g.add_argument("--write", action="store_true")
+    g.set_defaults(func=cmd_generic)
+
+    mu = sub.add_parser("muscles", help="knee moment arms and lengths of every muscle over a knee range")
+    mu.add_argument("subject")
+    mu.add_argument("--knee-deg", default="0:120:5")
+    mu.add_argument("--hip-deg", help="F,A,R hip flexion, adduction, rotation (degrees)")
+    mu.add_argument("--ankle-deg", type=float, default=0.0)
+    mu.add_argument("--muscle-set", default="paper18")
+    mu.add_argument("--csv")
+    mu.set_defaults(func=cmd_muscles)
+
+    t = sub.add_parser("tables", help="build a subject's coefficient tables (default workspace)")
+    t.add_argument("subject")
+    t.add_argument("--out")
+    t.add_argument("--muscle-set", default="paper18")
+    t.add_argument("--knee-step-deg", type=float)
+    t.set_defaults(func=cmd_tables)
+
+    e = sub.add_parser("estimate", help="muscle, ligament and contact forces of a trial")
+    e.add_argument("subject")
+    e.add_argument("trial")
+    e.add_argument("--model", choices=["sgm", "fdm"], default="sgm")
+    e.add_argument("--out", required=True)
+    e.add_argument("--forces", help="external loads (.mot) for a TRC trial")
+    e.add_argument("--marker-map")
+    e.add_argument("--window", type=int, default=11, help="local cubic fit window (FDM), samples")
+    e.add_argument("--muscle-set", default="paper18")
+    e.set_defaults(func=cmd_estimate)
+
+    v = sub.add_parser("view", help="inspect a subject (and a trial) with meshcat in a browser")
+    v.add_argument("subject")
+    v.add_argument("--trial")
+    v.add_argument("--html", help="write a self-contained page and exit")
+    v.add_argument("--port", type=int)
+    v.set_defaults(func=cmd_view)
+    return p
+
+
+def main(argv=None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except LowLimbError as e:
+        print(f"lowlimb {args.cmd}: error: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
