@@ -31,6 +31,7 @@ from .kinematics import LandmarkChecker, coordinates_from_landmarks, frame_offse
 from .knee import KneeForces, knee_geometry, ligament_unit_load, solve_knee, unit_loads_exact
 from .landmarks import LANDMARKS
 from .model import closure_q, coupling, create_data, inverse_dynamics
+from .realtime import knee_solve_fast
 from .muscles import length_gradients_q, path_state
 
 __all__ = ["STATUSES", "Estimate", "TrialEstimate", "Estimator", "run_fdm", "quasi_static_index"]
@@ -195,10 +196,42 @@ class Estimator:
             "tibia": (subj.segments["tibia"].mass_kg, subj.segments["tibia"].com_m),
             "foot": (subj.segments["foot"].mass_kg, subj.segments["foot"].com_m),
         }
+        from .realtime import FastChain
+
+        self._chain = FastChain(model)
+        ref = subj.knee.plane_M_tibia_ref
+        self._refR, self._refp = ref.rotation, ref.translation_m
+        self._tib_com_c = ref.act(subj.segments["tibia"].com_m)
+        self._mt = subj.segments["tibia"].mass_kg
+        self._mf = subj.segments["foot"].mass_kg
+        ank = subj.ankle
+        self._F0R = ank.tibia_M_foot_ref.rotation
+        self._a_loc = self._F0R.T @ ank.axis_tibia
+        self._ajc = ank.point_tibia_m
+        self._ajc_in_foot = ank.tibia_M_foot_ref.inverse().act(ank.point_tibia_m)
+        self._com_f = subj.segments["foot"].com_m
+        self._com_rel = self._F0R @ (self._com_f - self._ajc_in_foot)
+        self._ank_axis = ank.axis_tibia / np.linalg.norm(ank.axis_tibia)
+        ey = ref.rotation[:, 1]
+        self._normal = tuple(float(x) for x in (-ey[:2] / np.linalg.norm(ey[:2])))
+        kv = model.knee_v
+        self._kv = kv
+        self._A = np.zeros((len(kv), len(kv)))
+        self._A[-1, 0] = self._A[-1, 1] = 1.0
+        self._rhs = np.zeros(len(kv))
+        self._rhs[-1] = 1.0
+        self._cons = []
+        k = 0
+        for c, cd in zip(model.closures, self.data.constraint_data):
+            rows = np.array(c.rows, dtype=np.intp)
+            self._cons.append((c.constraint, cd, slice(k, k + len(rows)), np.ix_(rows, kv)))
+            k += len(rows)
+        jt = model.pin_model.frames[self._tibia_fid]
+        self._tib_joint, self._tib_place = jt.parentJoint, jt.placement
 
     # ---------------------------------------------------------------------------------
     def step(self, landmarks_m, force_n, moment_nm, point_m, *, time_s: float = 0.0) -> Estimate:
-        """Estimate one frame.
+        """Estimate one frame (the real-time path).
 
         Parameters
         ----------
@@ -210,59 +243,96 @@ class Estimator:
 
         Returns
         -------
-        Estimate — never raises for bad data; see ``status``.
+        Estimate — never raises for bad data; see ``status``.  Steady state allocates only
+        the returned estimate (buffers live in the estimator).
         """
         n = self.n_muscles
         try:
             lm = np.asarray(landmarks_m, dtype=float)
-            f = np.asarray(force_n, dtype=float)
-            mo = np.asarray(moment_nm, dtype=float)
-            pt = np.asarray(point_m, dtype=float)
+            w = np.concatenate([np.ravel(force_n), np.ravel(moment_nm), np.ravel(point_m)]).astype(float)
         except (TypeError, ValueError):
             return _nan_estimate(time_s, "bad_wrench", n)
-        if lm.shape != (len(LANDMARKS), 3):
+        if lm.shape != (len(LANDMARKS), 3) or not np.isfinite(lm).all():
             return _nan_estimate(time_s, "missing_landmarks", n)
-        if f.shape != (3,) or mo.shape != (3,) or pt.shape != (3,) or not (
-            np.isfinite(f).all() and np.isfinite(mo).all() and np.isfinite(pt).all()
-        ):
+        if w.shape != (9,) or not np.isfinite(w).all():
             return _nan_estimate(time_s, "bad_wrench", n)
-        lm1 = lm[None]
-        missing, implausible = self.checker.check(lm1)
-        if missing[0]:
-            return _nan_estimate(time_s, "missing_landmarks", n)
-        if implausible[0]:
+        d = lm[self.checker.ia] - lm[self.checker.ib]
+        dist = np.sqrt(np.einsum("ki,ki->k", d, d))
+        if np.any(np.abs(dist - self.checker.ref) > self.checker.tolerance_m):
             return _nan_estimate(time_s, "implausible_landmarks", n)
-        kin = coordinates_from_landmarks(self.model, lm1, offsets=self._offsets)
-        y = kin.y[0]
-        lk = self.tables.lookup(y)
-        if not lk.inside or not np.all(np.isfinite(y)):
-            return _nan_estimate(time_s, "outside_workspace", n, y)
-        try:
-            base = np.concatenate([kin.pelvis_p_m[0], pin.Quaternion(kin.pelvis_R[0]).coeffs()])
-            q = closure_q(self.model, self.data, y, base_q=base, polish=False)
-        except LowLimbError:
-            return _nan_estimate(time_s, "closure_failed", n, y)
+        y, q = self._chain.solve(lm.tolist())
+        yv = np.array(y)
+        if q is None:
+            return _nan_estimate(time_s, "closure_failed", n, yv)
+        feat, lig, inside = self.tables.lookup_fast(y)
+        if not inside:
+            return _nan_estimate(time_s, "outside_workspace", n, yv)
+        f, mo, pt = w[:3], w[3:6], w[6:]
         tau, world_R_c, world_o_c = self._tau_knee(q, f, mo, pt)
-        return self._finish(time_s, y, tau, lk, world_R_c, world_o_c, f, mo, pt)
+        C = feat[:, 0]
+        B = C * self.areas
+        if tau >= 0:
+            Bs = np.maximum(B, 0.0)
+        else:
+            Bs = np.minimum(B, 0.0)
+        ss = float(Bs @ Bs)
+        if ss <= 0.0:
+            return _nan_estimate(time_s, "no_muscle_for_moment", n, yv)
+        F = self.areas * Bs * (tau / ss)  # eq. 10 with the active set (eq. 9, F ≥ 0)
+        # knee free-body diagram (tibia + foot), coupler frame
+        t_pl = -float(F @ feat[:, 7]) / lig[6]
+        force = F @ feat[:, 1:4] + t_pl * lig[:3]
+        moment = F @ feat[:, 4:7] + t_pl * lig[3:6]
+        Rt = world_R_c.T
+        fe = Rt @ f
+        r_pt = Rt @ (pt - world_o_c)
+        force += fe
+        moment += Rt @ mo + _cross3(r_pt, fe)
+        g_c = Rt @ GRAVITY
+        c_foot = self._foot_com_c(y[4])
+        Wt = self._mt * g_c
+        Wf = self._mf * g_c
+        force += Wt + Wf
+        moment += _cross3(self._tib_com_c, Wt) + _cross3(c_foot, Wf)
+        p = self._chain._coupler(y[3])
+        acl, pcl, contact, m_icr, ok = knee_solve_fast(self._chain, y[3], p, force, moment, self._normal)
+        return Estimate(time_s, "ok" if ok else "no_tension_only_solution", yv, float(tau), F, acl, pcl, contact, t_pl,
+                        -force, m_icr)
+
+    def _foot_com_c(self, theta):
+        """Foot CoM in the tibia coupler frame at ankle angle θ (rad): the CoM relative to
+        the ankle centre, turned about the ankle axis (Rodrigues), then into the coupler frame."""
+        v = self._com_rel  # foot CoM − AJC, in the reference foot orientation, tibia frame
+        a = self._ank_axis
+        c, s = math.cos(theta), math.sin(theta)
+        axv = _cross3(a, v)
+        rot = v * c + axv * s + a * (float(a @ v) * (1.0 - c))
+        return self._refR @ (self._ajc + rot) + self._refp
 
     def _tau_knee(self, q, f, mo, pt):
-        """τ_Mus on the knee = −(τ_G + τ_Ext) from Pinocchio (gravity, foot Jacobian, S)."""
+        """τ_Mus on the knee = −(τ_G + τ_Ext) from Pinocchio: ``computeGeneralizedGravity``,
+        the foot's joint Jacobian, and the knee column of S from the constraint Jacobians."""
         model, data = self.model, self.data
         pm, pd = model.pin_model, data.pin_data
+        kv = self._kv
         g = pin.computeGeneralizedGravity(pm, pd, q)
-        J = pin.computeJointJacobian(pm, pd, q, self._foot_joint)
-        sk = _knee_column(model, data, q)
-        kv = model.knee_v
+        pin.computeJointJacobians(pm, pd, q)
+        A = self._A
+        for c, cd, sl, ix in self._cons:
+            c.calc(pm, pd, cd)
+            A[sl] = c.jacobian(pm, pd, cd)[ix]
+        sk = np.linalg.solve(A, self._rhs)
+        J = pin.getJointJacobian(pm, pd, self._foot_joint, pin.LOCAL)
         oMi = pd.oMi[self._foot_joint]
         R = oMi.rotation
-        m_o = mo + np.cross(pt - oMi.translation, f)
-        tq_ext = J[:3].T @ (R.T @ f) + J[3:].T @ (R.T @ m_o)
-        tau_g = -(sk @ g[kv])
-        tau_e = sk @ tq_ext[kv]
-        oMt = pd.oMi[pm.frames[self._tibia_fid].parentJoint] * pm.frames[self._tibia_fid].placement
-        world_R_c = oMt.rotation @ self._ref.rotation.T
-        world_o_c = oMt.translation - world_R_c @ self._ref.translation_m
-        return -(tau_g + tau_e), world_R_c, world_o_c
+        m_o = mo + _cross3(pt - oMi.translation, f)
+        tq_ext = J[:3, kv].T @ (R.T @ f) + J[3:, kv].T @ (R.T @ m_o)
+        tau = float(sk @ g[kv]) - float(sk @ tq_ext)
+        oMt = pd.oMi[self._tib_joint]
+        Rt_ = oMt.rotation @ self._tib_place.rotation
+        world_R_c = Rt_ @ self._refR.T
+        world_o_c = oMt.translation + oMt.rotation @ self._tib_place.translation - world_R_c @ self._refp
+        return tau, world_R_c, world_o_c
 
     def _finish(self, time_s, y, tau, lk, world_R_c, world_o_c, f, mo, pt) -> Estimate:
         n = self.n_muscles
@@ -405,6 +475,10 @@ class Estimator:
             resultant_n=out["res"], moment_residual_nm=out["mres"], muscle_names=self.muscle_set.names, model="sgm",
             tau_inertia_nm=np.zeros(nf),
         )
+
+
+def _cross3(a, b):
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
 def _knee_column(model, data, q):

@@ -213,6 +213,53 @@ class CoefficientTables:
         vals[~ok] = np.nan
         return vals, ok
 
+    def _fast_setup(self):
+        groups = []
+        for g in list(self.groups) + [self.ligament]:
+            d = len(g.coords)
+            # corner order of itertools.product((0, 1), repeat=d): the first coordinate slowest
+            deltas = [0]
+            for j in range(d):
+                deltas = [x for x in deltas for _ in (0, 1)]
+                deltas = [x + (k % 2) * int(g.strides[j]) for k, x in enumerate(deltas)]
+            groups.append((
+                [int(i) for i in g.y_index], [float(x) for x in g.start], [float(x) for x in g.step],
+                [int(x) - 2 for x in g.n], [int(x) for x in g.strides], np.array(deltas, dtype=np.intp),
+                g.values, g.muscles, g.n_features, [float(x) - 1 + 1e-9 for x in g.n],
+            ))
+        object.__setattr__(self, "_fast", groups)
+        object.__setattr__(self, "_feat", np.empty((self.n_muscles, N_MUSCLE_FEATURES)))
+        return groups
+
+    def lookup_fast(self, y) -> tuple[np.ndarray, np.ndarray, bool]:
+        """Real-time :meth:`lookup`: ``y`` a sequence of 5 floats.  Returns (muscle features
+        (n, 8) — a buffer reused by the next call —, ligament features (7,), inside)."""
+        groups = getattr(self, "_fast", None) or self._fast_setup()
+        feat = self._feat
+        lig = None
+        last = len(groups) - 1
+        for gi, (yi, start, step, nmax, strides, deltas, values, muscles, nfeat, umax) in enumerate(groups):
+            base = 0
+            wc = [1.0]
+            for j, k in enumerate(yi):
+                u = (y[k] - start[j]) / step[j]
+                if u < -1e-9 or u > umax[j]:
+                    return feat, None, False
+                i = int(u)
+                if i > nmax[j]:
+                    i = nmax[j]
+                elif i < 0:
+                    i = 0
+                base += i * strides[j]
+                t = u - i
+                wc = [w for x in wc for w in (x * (1.0 - t), x * t)]
+            v = np.dot(wc, values[deltas + base])
+            if gi == last:
+                lig = v
+            else:
+                feat[muscles] = v.reshape(len(muscles), nfeat)
+        return feat, lig, True
+
     def lookup(self, y: np.ndarray) -> "TableLookup":
         """Everything tabulated, interpolated at joint coordinates ``y`` (5,), rad.
 
