@@ -177,7 +177,8 @@ def load_model(source: str | Path | Subject = "generic", *, floating: bool = Fal
     source : "generic", a URDF path (its ``.json`` description beside it), a folder holding
         one ``*.urdf`` + ``*.json`` pair, or a :class:`Subject` (built in memory).
     floating : bool
-        Free-flyer pelvis (True) or fixed pelvis (False).
+        Free-flyer pelvis (True; the world is the lab frame, z up, gravity −z) or fixed
+        pelvis (False; the pelvis frame is the world, upright, gravity −Y).
     """
     if isinstance(source, Subject):
         return model_from_subject(source, floating=floating)
@@ -229,6 +230,9 @@ def _build(text: str, desc: dict, subject: Subject, *, floating: bool, urdf_path
         pm = pin.buildModelFromXML(text, pin.JointModelFreeFlyer())
     else:
         pm = pin.buildModelFromXML(text)
+        # A fixed pelvis stands upright: its Y axis (ISB, superior) is the world's vertical,
+        # so gravity is −Y in the pelvis frame (Pinocchio's default −Z would be lateral).
+        pm.gravity = pin.Motion(np.array([0.0, -9.81, 0.0]), np.zeros(3))
     jid = {pm.names[i]: i for i in range(1, pm.njoints)}
     fid = {pm.frames[i].name: i for i in range(pm.nframes)}
     needed = _HIP_JOINTS + _KNEE_JOINTS + ("ankle",)
@@ -347,7 +351,7 @@ def closure_q(
     ModelError
         If the four-bar cannot assemble at φ (outside its range).
     ConvergenceError
-        If the Newton polish does not reach ``tol``.
+        If the Newton polish leaves a residual above max(``tol``, 1e-10) m.
     """
     y = _split_y(model, y)
     q = data.q

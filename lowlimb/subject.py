@@ -172,7 +172,10 @@ class Subject:
         return out
 
     def segment_lengths_m(self) -> dict:
-        return {s: self.segments[s].length_m for s in ("femur", "tibia", "foot")}
+        """Landmark-defined segment lengths, m (the ``segment_lengths_m`` of :func:`make_subject`):
+        femur HJC–mid-epicondyles, tibia mid tibial epicondyles–mid-malleoli, foot heel–MT2.
+        (Dumas' lengths, used for the inertia, are ``segments[s].length_m``.)"""
+        return _generic_lengths({s: self.segments[s].landmarks_m for s in ("femur", "tibia", "foot")})
 
     def to_json_dict(self) -> dict:
         """A JSON-serialisable description (inverse of :func:`subject_from_json_dict`)."""
@@ -187,8 +190,11 @@ class Subject:
 def segment_frames_from_landmarks(lm: Mapping[str, np.ndarray], side: str, *, hjc_m: np.ndarray | None = None) -> dict:
     """Anatomical frames (world_M_segment) of pelvis, femur (needs ``hjc_m``), tibia, foot.
 
-    Definitions follow TLEM/ISB exactly (see ``lowlimb/data/PROVENANCE.md``), so the generic
-    landmarks give identity frames.  ``lm`` maps canonical names to (3,) world positions.
+    Definitions follow TLEM/ISB (see ``lowlimb/data/PROVENANCE.md``).  On the generic
+    landmarks they give the TLEM segment frames up to the rounding of the published data
+    (the pelvis is turned 3.3e-4 rad: TLEM's PSIS lie 5e-5 m below its ASIS);
+    :func:`lowlimb.kinematics.frame_offsets` holds those constant offsets.  ``lm`` maps
+    canonical names to (3,) world positions.
     """
     s = side_sign(side)
     out = {}
@@ -464,7 +470,7 @@ def make_subject(
             hjc = scale["pelvis"] @ anat.hjc_in_pelvis_m
             notes["hjc"] = "TLEM HJC scaled with the pelvis (no functional or regression HJC given)"
         else:
-            hjc = np.asarray(hjc_in_pelvis_m, float)
+            hjc = _check_hjc(hjc_in_pelvis_m)
         hjc_world = frames0["pelvis"].act(hjc)
         frames = segment_frames_from_landmarks(lm, side, hjc_m=hjc_world)
         for seg in ("pelvis", "femur", "tibia", "foot"):
@@ -498,25 +504,27 @@ def make_subject(
                 if seg in widths
                 else s_len
             )
-            s_other = math.sqrt(s_len * s_wid)
-            diag = [s_other, s_len, s_wid] if seg != "foot" else [s_len, s_other, s_wid]
-            scale[seg] = np.diag(diag)
+            # Matias construction on scaled generic vectors: the length and width vectors
+            # map exactly (the third axis takes their geometric mean).
+            gv = gen_vec[seg]
+            target = np.column_stack([gv[:, 0] * s_len, gv[:, 1] * s_wid, gv[:, 2] * math.sqrt(s_len * s_wid)])
+            scale[seg] = _matias(target, gv, seg)
         s_p = scale["femur"][1, 1]
         if "pelvis" in widths:
             s_pw = _check_positive("segment_widths_m['pelvis']", widths["pelvis"], 0.1, 0.5, "m") / gen_wid["pelvis"]
-            scale["pelvis"] = np.diag([s_p, s_p, s_pw])
+            gv = gen_vec["pelvis"]
+            target = np.column_stack([gv[:, 0] * s_pw, gv[:, 1] * s_p, gv[:, 2] * math.sqrt(s_pw * s_p)])
+            scale["pelvis"] = _matias(target, gv, "pelvis")
         else:
             scale["pelvis"] = np.eye(3) * s_p
         for seg in ("pelvis", "femur", "tibia", "foot"):
             subj_lm[seg] = {k: scale[seg] @ v for k, v in gen[seg].items()}
-        hjc = scale["pelvis"] @ anat.hjc_in_pelvis_m if hjc_in_pelvis_m is None else np.asarray(hjc_in_pelvis_m, float)
+        hjc = scale["pelvis"] @ anat.hjc_in_pelvis_m if hjc_in_pelvis_m is None else _check_hjc(hjc_in_pelvis_m)
         if height is None:
             height = _implied_height(subj_lm)
     scale["patella"] = scale["femur"]
     subj_lm["patella"] = {}
-    hjc = np.asarray(hjc, float)
-    if hjc.shape != (3,) or not np.all(np.isfinite(hjc)):
-        raise InputError(f"hjc_in_pelvis_m must be 3 finite numbers in metres (got {hjc!r})")
+    hjc = _check_hjc(hjc)
 
     knee = _build_knee(anat, scale, fourbar, plane_M_tibia_ref, fourbar_fit_rms_m)
     ankle = _build_ankle(subj_lm, anat, scale, s_sign)
@@ -534,6 +542,19 @@ def make_subject(
         scaling_method=method,
         notes=notes,
     )
+
+
+def _check_hjc(value) -> np.ndarray:
+    try:
+        hjc = np.asarray(value, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError(f"hjc_in_pelvis_m must be 3 finite numbers in metres (got {value!r})") from None
+    if hjc.shape != (3,) or not np.all(np.isfinite(hjc)):
+        raise InputError(f"hjc_in_pelvis_m must be 3 finite numbers in metres (got {value!r})")
+    if np.linalg.norm(hjc) > 0.5:
+        raise InputError(f"hjc_in_pelvis_m = {hjc.tolist()} is {np.linalg.norm(hjc):.2f} m from mid-ASIS: "
+                         "it looks like millimetres; give metres")
+    return hjc
 
 
 def _validate_landmarks(landmarks_m: Mapping[str, np.ndarray]) -> dict:
@@ -564,7 +585,9 @@ def _validate_landmarks(landmarks_m: Mapping[str, np.ndarray]) -> dict:
 def _matias(v_subject: np.ndarray, v_generic: np.ndarray, seg: str) -> np.ndarray:
     if abs(np.linalg.det(v_generic)) < 1e-12 or abs(np.linalg.det(v_subject)) < 1e-12:
         raise ModelError(f"the {seg} landmarks are degenerate (coplanar with the origin); cannot scale {seg}")
-    return v_subject @ np.linalg.inv(v_generic)
+    S = v_subject @ np.linalg.inv(v_generic)
+    # TLEM at its own size: keep the identity exact (no 1e-16 noise in every point)
+    return np.eye(3) if np.abs(S - np.eye(3)).max() < 1e-13 else S
 
 
 def _generic_lengths(gen: dict) -> dict:
@@ -616,6 +639,14 @@ def _build_knee(anat, scale, fourbar_, plane_M_tibia_ref, fit_rms) -> KneeModel:
         plane_M_tibia_ref = Placement(k_M_t0_g.rotation, k_M_t0_g.translation_m * s_knee)
     elif plane_M_tibia_ref is None:
         raise InputError("a subject four-bar needs plane_M_tibia_ref (the tibia at full extension in K)")
+    phis = np.radians(np.arange(0.0, 120.5, 1.0))
+    ok = fb.assembles(fourbar_, phis) & fb.is_crossed(fourbar_, phis)
+    if not np.all(ok):
+        bad = float(np.degrees(phis[np.flatnonzero(~ok)[0]]))
+        raise ModelError(
+            f"the four-bar cannot assemble as a crossed linkage over 0–120° of knee flexion (fails at {bad:.0f}°); "
+            "re-run the synthesis with wider bounds or check the knee trial"
+        )
     femur_M_tibia_ref = plane * plane_M_tibia_ref
 
     # Patella: the TLEM neutral placement scaled, then turned about its hinge so that the

@@ -256,6 +256,10 @@ def model_description(subject: Subject, urdf_text: str, urdf_name: str) -> dict:
             {"name": f"pelvis_{a}", "unit": u}
             for a, u in (("tx", "m"), ("ty", "m"), ("tz", "m"), ("rx", "rad"), ("ry", "rad"), ("rz", "rad"))
         ],
+        "gravity": {
+            "fixed_pelvis": "pelvis frame is the world, upright: gravity (0, -9.81, 0) m/s^2 (set model.gravity)",
+            "floating_pelvis": "lab frame, z up: gravity (0, 0, -9.81) m/s^2 (Pinocchio's default)",
+        },
         "closures": [
             {
                 "name": "pcl",

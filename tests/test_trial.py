@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
 from pathlib import Path
 
 import ezc3d
@@ -197,9 +198,9 @@ def test_npz_save_load_identity_property(tmp_path_factory, n, k, seed, with_wren
     extra = {}
     if with_wrench:
         extra = dict(force_n=rng.normal(size=(n, 3)), moment_nm=rng.normal(size=(n, 3)),
-                     point_m=rng.normal(size=(n, 3)))  # fmt: skip
+                     point_m=rng.normal(size=(n, 3)))
     trial = Trial(time_s=rng.normal() + np.arange(n) / 50.0, rate_hz=50.0,
-                  landmark_names=tuple(f"m{i}" for i in range(k)), landmarks_m=landmarks, **extra)  # fmt: skip
+                  landmark_names=tuple(f"m{i}" for i in range(k)), landmarks_m=landmarks, **extra)
     path = tmp_path_factory.mktemp("npz") / "t.npz"
     write_trial(trial, path)
     assert_same_trial(read_trial(path), trial)
@@ -277,7 +278,7 @@ def test_wrench_from_sensor_hand_computed():
     np.testing.assert_allclose(same.force_n, [[1.0, -3.0, 2.0]])
     # Per-frame poses broadcast the same way.
     two = wrench_from_sensor(np.vstack([force_sensor] * 2), np.vstack([moment_sensor] * 2),
-                             np.stack([world_R_sensor, np.eye(3)]), np.vstack([origin, origin]))  # fmt: skip
+                             np.stack([world_R_sensor, np.eye(3)]), np.vstack([origin, origin]))
     np.testing.assert_allclose(two.force_n, [[-1.0, 3.0, -2.0], [-1.0, -2.0, -3.0]])
     # Moved to the world origin: M_O = M_p + (p - O) x F.
     np.testing.assert_allclose(w.at([0.0, 0.0, 0.0]).moment_nm, [[-0.1, 0.3, -0.2] + np.cross(origin, [-1.0, 3.0, -2.0])])
@@ -285,7 +286,7 @@ def test_wrench_from_sensor_hand_computed():
 
 def test_wrench_from_sensor_errors():
     ok = dict(force_sensor_n=np.zeros((2, 3)), moment_sensor_nm=np.zeros((2, 3)),
-              world_R_sensor=np.eye(3), world_p_sensor_m=np.zeros(3))  # fmt: skip
+              world_R_sensor=np.eye(3), world_p_sensor_m=np.zeros(3))
     with pytest.raises(InputError, match=r"world_R_sensor\[0\] is not a rotation matrix"):
         wrench_from_sensor(**{**ok, "world_R_sensor": 2.0 * np.eye(3)})
     with pytest.raises(InputError, match="is not a rotation matrix.*det = -1"):
@@ -337,7 +338,8 @@ def test_wrench_validation():
         Wrench(force_n=np.full((1, 3), np.inf), moment_nm=np.zeros((1, 3)), point_m=np.zeros((1, 3)))
 
 
-def write_c3d_with_plate(path: Path, channels: np.ndarray, *, kind: int = 2, origin_mm=(0.0, 0.0, 40.0)) -> None:
+def write_c3d_with_plate(path: Path, channels: np.ndarray, *, kind: int = 2, origin_mm=(0.0, 0.0, 40.0),
+                         edit=None) -> None:
     """A one-marker C3D with an AMTI-like type-2 plate: plate z down, plate y = -world y,
     surface centre at world (300, 200, 0) mm, ORIGIN given with the manufacturer's +z sign."""
     n = channels.shape[0]
@@ -363,6 +365,8 @@ def write_c3d_with_plate(path: Path, channels: np.ndarray, *, kind: int = 2, ori
     fp["CORNERS"]["value"] = corners.T[:, :, None]
     fp["ORIGIN"]["value"] = np.array(origin_mm, dtype=float).reshape(3, 1)
     fp["CHANNEL"]["value"] = np.arange(1, 7).reshape(6, 1)
+    if edit is not None:
+        edit(c3d)
     c3d.write(str(path))
 
 
@@ -385,7 +389,7 @@ def test_c3d_force_plate_hand_computed(tmp_path):
     np.testing.assert_allclose(trial.moment_nm, [[0.0, 0.0, 2.0]] * 3, atol=1e-4)
     # The same through the public constructor, from the plate's world-frame quantities:
     ref = wrench_from_force_plate(np.tile([10.0, 20.0, -700.0], (3, 1)), trial.point_m,
-                                  np.full(3, 2.0), normal=(0.0, 0.0, -1.0))  # fmt: skip
+                                  np.full(3, 2.0), normal=(0.0, 0.0, -1.0))
     np.testing.assert_allclose(trial.moment_nm, ref.moment_nm, atol=1e-4)
     np.testing.assert_allclose(trial.force_n, ref.force_n, atol=1e-4)
     # ... and ezc3d's force-platform module agrees on the CoP.
@@ -438,7 +442,7 @@ def write_json(path: Path, content: dict | str) -> Path:
 
 def minimal_map(**landmarks) -> dict:
     return {"name": "test", "description": "a test map", "units_hint": "mm",
-            "landmarks": landmarks or {"FE_lat": "{S}KNE"}}  # fmt: skip
+            "landmarks": landmarks or {"FE_lat": "{S}KNE"}}
 
 
 def test_shipped_marker_maps_resolve_the_side():
@@ -513,7 +517,7 @@ PIG_RIGHT_MM = {  # a standing subject, lab frame z up, millimetres
     "RKNE": (80.0, 140.0, 520.0), "RANK": (60.0, 130.0, 90.0),
     "RHEE": (-20.0, 110.0, 60.0), "RTOE": (150.0, 110.0, 50.0),
     "RTHI": (100.0, 160.0, 700.0),
-}  # fmt: skip
+}
 
 
 def write_trc(path: Path, markers: dict[str, tuple[float, float, float]], *, units: str = "mm", n: int = 4) -> Path:
@@ -537,7 +541,7 @@ def test_plug_in_gait_map_applied_to_a_trc(tmp_path):
     path = write_trc(tmp_path / "walk.trc", PIG_RIGHT_MM)
     trial = read_trial(path, marker_map="plug_in_gait_lower_body", side="right")
     assert trial.landmark_names == ("ASIS_ipsi", "ASIS_contra", "PSIS_ipsi", "PSIS_contra",
-                                    "FE_lat", "MAL_lat", "HEEL", "MT2")  # fmt: skip
+                                    "FE_lat", "MAL_lat", "HEEL", "MT2")
     np.testing.assert_allclose(trial.landmark("FE_lat")[0], [0.080, 0.140, 0.520])
     np.testing.assert_allclose(trial.landmark("ASIS_contra")[0], [0.120, -0.130, 1.000])
     assert trial.metadata == {"side": "right", "marker_map": "plug_in_gait_lower_body"}
@@ -622,7 +626,7 @@ def test_metres_labelled_millimetres_and_unknown_units(tmp_path):
 
 def trial_kwargs(n: int = 5, k: int = 2) -> dict:
     return dict(time_s=np.arange(n) / RATE_HZ, rate_hz=RATE_HZ,
-                landmark_names=tuple(f"m{i}" for i in range(k)), landmarks_m=np.zeros((n, k, 3)))  # fmt: skip
+                landmark_names=tuple(f"m{i}" for i in range(k)), landmarks_m=np.zeros((n, k, 3)))
 
 
 @pytest.mark.parametrize(
@@ -718,7 +722,7 @@ def write_mot(path: Path, labels: list[str], rows: np.ndarray, *, endheader: boo
 
 def force_set(prefix: str) -> list[str]:
     return ([f"{prefix}force_v{a}" for a in "xyz"] + [f"{prefix}force_p{a}" for a in "xyz"]
-            + [f"{prefix}torque_{a}" for a in "xyz"])  # fmt: skip
+            + [f"{prefix}torque_{a}" for a in "xyz"])
 
 
 def test_mot_is_resampled_to_the_marker_times_and_sets_are_selectable(tmp_path):
@@ -727,13 +731,13 @@ def test_mot_is_resampled_to_the_marker_times_and_sets_are_selectable(tmp_path):
     right = np.column_stack([np.zeros((6, 2)), 100.0 * t[:, None] + 600.0, np.zeros((6, 6))])
     left = np.column_stack([np.full((6, 3), 7.0), np.zeros((6, 6))])
     mot = write_mot(tmp_path / "w.mot", ["time", *force_set("ground_"), *force_set("1_ground_")],
-                    np.column_stack([t, right, left]))  # fmt: skip
+                    np.column_stack([t, right, left]))
     trial = read_trial(trc, forces=mot)
     np.testing.assert_array_equal(trial.force_n[:3, 2], 100.0 * trial.time_s[:3] + 600.0)  # exact
     assert np.isnan(trial.force_n[3]).all()  # t = 0.03 s is past the MOT's last sample
     # Samples between marker frames are interpolated linearly (a linear signal is kept).
     shifted = write_mot(tmp_path / "s.mot", ["time", *force_set("ground_")],
-                        np.column_stack([t + 0.0025, right]))  # fmt: skip
+                        np.column_stack([t + 0.0025, right]))
     between = read_trial(trc, forces=shifted)
     np.testing.assert_allclose(between.force_n[1:3, 2], 100.0 * (between.time_s[1:3] - 0.0025) + 600.0)
     assert np.isnan(between.force_n[0]).all()  # before the first sample
@@ -848,3 +852,175 @@ def test_read_trial_argument_errors(tmp_path):
     assert read_trial(with_emg, emg_channels=["EMG_BF"]).emg_names == ("EMG_BF",)
     with pytest.raises(InputError, match=r"EMG channel\(s\) 'EMG_X' not in .*e\.npz; it has: EMG_VL, EMG_BF"):
         read_trial(with_emg, emg_channels=["EMG_X"])
+
+
+# --------------------------------------------------------------------------------------------
+# The remaining error paths of the readers
+# --------------------------------------------------------------------------------------------
+
+PLATE_CHANNELS = np.tile([10.0, -20.0, 700.0, 1000.0, -2000.0, 500.0], (3, 1))
+
+
+def _set(group: str, name: str, value):
+    def edit(c3d):
+        c3d["parameters"][group][name]["value"] = value
+    return edit
+
+
+@pytest.mark.parametrize(
+    ("edit", "match"),
+    [
+        (_set("FORCE_PLATFORM", "TYPE", np.array([], dtype=int)), "FORCE_PLATFORM:TYPE has 0 entries for 1 plates"),
+        (_set("FORCE_PLATFORM", "CHANNEL", np.arange(1, 6).reshape(5, 1)), r"FORCE_PLATFORM:CHANNEL has shape \(5, 1\)"),
+        (_set("FORCE_PLATFORM", "CHANNEL", np.array([1, 2, 3, 4, 5, 9]).reshape(6, 1)),
+         r"CHANNEL of plate 0 points at analog channels \[1, 2, 3, 4, 5, 9\] but the file has 6"),
+        (_set("FORCE_PLATFORM", "CORNERS", np.zeros((3, 3, 1))), r"FORCE_PLATFORM:CORNERS has shape \(3, 3, 1\)"),
+        (_set("FORCE_PLATFORM", "ORIGIN", np.zeros((2, 1))), r"FORCE_PLATFORM:ORIGIN has shape \(2, 1\)"),
+        (_set("FORCE_PLATFORM", "TYPE", np.array([4])), r"FORCE_PLATFORM:CAL_MATRIX has shape \(0,\); a type-4 plate needs"),
+        (_set("ANALOG", "UNITS", ["kN", "N", "N", "Nmm", "Nmm", "Nmm"]), "UNITS of force channel 1 is 'kN'; lowlimb reads plate forces in N"),
+        (_set("ANALOG", "UNITS", ["N", "N", "N", "Nmm", "lbf.in", "Nmm"]), "UNITS of moment channel 5 is 'lbf.in'; expected Nmm or Nm"),
+        (lambda c3d: c3d.add_parameter("LOWLIMB", "METADATA", ["{bad"]), "LOWLIMB:METADATA is not valid JSON"),
+    ],
+)
+def test_malformed_c3d_parameters(tmp_path, edit, match):
+    path = tmp_path / "plate.c3d"
+    write_c3d_with_plate(path, PLATE_CHANNELS, edit=edit)
+    with pytest.raises(InputError, match=match):
+        read_trial(path)
+
+
+def test_type_4_plate_applies_its_calibration_matrix(tmp_path):
+    reference, calibrated = tmp_path / "t2.c3d", tmp_path / "t4.c3d"
+    write_c3d_with_plate(reference, PLATE_CHANNELS)
+
+    def type_4(c3d):
+        c3d["parameters"]["FORCE_PLATFORM"]["TYPE"]["value"] = np.array([4])
+        c3d["parameters"]["FORCE_PLATFORM"]["CAL_MATRIX"]["value"] = (2.0 * np.eye(6))[:, :, None]
+
+    write_c3d_with_plate(calibrated, PLATE_CHANNELS / 2.0, edit=type_4)
+    want, got = read_trial(reference), read_trial(calibrated)
+    np.testing.assert_allclose(got.force_n, want.force_n, atol=1e-4)
+    np.testing.assert_allclose(got.point_m, want.point_m, atol=1e-6)
+    np.testing.assert_allclose(got.moment_nm, want.moment_nm, atol=1e-4)
+
+
+def test_c3d_subject_name_and_emg_units(tmp_path):
+    path = tmp_path / "plate.c3d"
+    write_c3d_with_plate(path, PLATE_CHANNELS, edit=lambda c3d: c3d.add_parameter("SUBJECTS", "NAMES", ["Jane"]))
+    assert read_trial(path).metadata == {"subject": "Jane"}
+    written = tmp_path / "t.c3d"
+    write_trial(make_trial(), written)
+    c3d = ezc3d.c3d(str(written))
+    c3d["parameters"]["ANALOG"]["UNITS"]["value"] = ["N"] * 3 + ["Nmm"] * 3 + ["mV", "counts"]
+    c3d.write(str(tmp_path / "mv.c3d"))
+    with pytest.raises(InputError, match="UNITS of EMG channel 'EMG_BF' is 'counts'; expected V, mV or uV"):
+        read_trial(tmp_path / "mv.c3d")
+    millivolts = read_trial(tmp_path / "mv.c3d", emg_channels=["EMG_VL"])
+    np.testing.assert_allclose(millivolts.emg[:, 0], make_trial().emg[:, 0] * 1e-3, rtol=1e-6)
+
+
+def test_c3d_without_frame_rate(tmp_path, monkeypatch):
+    # ezc3d refuses to write such a file, so fake what it would read from a hand-made one.
+    path = tmp_path / "plate.c3d"
+    write_c3d_with_plate(path, PLATE_CHANNELS)
+    real_init = ezc3d.c3d.Header.__init__
+
+    def zero_rate(self, *args, **kwargs):
+        real_init(self, *args, **kwargs)
+        self._storage["points"]["frame_rate"] = 0.0
+
+    monkeypatch.setattr(ezc3d.c3d.Header, "__init__", zero_rate)
+    with pytest.raises(InputError, match=r"holds no marker frames \(POINT:FRAMES = 3, POINT:RATE = 0.0\)"):
+        read_trial(path)
+
+
+def test_c3d_needs_ezc3d_and_says_how_to_install_it(tmp_path, monkeypatch):
+    (path,) = write_trial(make_trial(emg=False), tmp_path / "t.c3d")
+    monkeypatch.setitem(sys.modules, "ezc3d", None)
+    with pytest.raises(ImportError, match="reading and writing C3D needs ezc3d: pip install ezc3d"):
+        read_trial(path)
+
+
+def test_c3d_wrench_without_any_finite_point(tmp_path):
+    trial = make_trial(emg=False)
+    lost = trial.with_wrench(Wrench(force_n=trial.force_n, moment_nm=trial.moment_nm,
+                                    point_m=np.full((trial.n_frames, 3), np.nan)))
+    (path,) = write_trial(lost, tmp_path / "t.c3d")
+    back = read_trial(path)
+    np.testing.assert_allclose(back.force_n, trial.force_n, atol=C3D_ATOL_N)
+    assert np.isnan(back.moment_nm).all() and np.isnan(back.point_m).all()
+
+
+def test_more_malformed_trc_files(tmp_path):
+    good = write_trc(tmp_path / "g.trc", PIG_RIGHT_MM).read_text().splitlines()
+    bad = tmp_path / "bad.trc"
+    cases = [
+        ([good[0], good[1], good[2].replace("\t4\t", "\t4.5\t", 1), *good[3:]], "NumFrames and NumMarkers must be integers"),
+        ([*good[:3], good[3].replace("Frame#", "Frame"), *good[4:]], r"line 4 of a TRC file starts with 'Frame#\\tTime'"),
+        ([*good[:-1], good[-1] + "\t99"], "line 10 has 30 columns, expected 29"),
+        ([*good[:-1], "\t".join([good[-1].split("\t")[0], "", *good[-1].split("\t")[2:]])], "the Time column has blank cells"),
+    ]
+    for lines, match in cases:
+        bad.write_text("\n".join(lines) + "\n")
+        with pytest.raises(InputError, match=match):
+            read_trial(bad)
+
+
+def test_more_malformed_mot_files(tmp_path):
+    labels = ["time", *force_set("")]
+    rows = np.zeros((2, 10))
+    rows[1, 0] = 0.01
+    path = tmp_path / "m.mot"
+    path.write_text("m.mot\nversion=1\nendheader\n")
+    with pytest.raises(InputError, match="no column labels after 'endheader'"):
+        read_trial(path)
+    path.write_text("m.mot\nendheader\n" + "\t".join(labels) + "\n0\t1\t2\n")
+    with pytest.raises(InputError, match="a data row has 3 values, expected 10"):
+        read_trial(path)
+    text = write_mot(path, labels, rows).read_text().replace("nColumns=10", "nColumns=5")
+    path.write_text(text)
+    with pytest.raises(InputError, match="nColumns is 5 but 10 column labels follow"):
+        read_trial(path)
+    path.write_text("m.mot\nendheader\n" + "\t".join(labels) + "\n")
+    with pytest.raises(InputError, match="no data rows after the column labels"):
+        read_trial(path)
+
+
+def test_more_malformed_npz_files(tmp_path):
+    (path,) = write_trial(make_trial(emg=False), tmp_path / "t.npz")
+    with np.load(path) as data:
+        arrays = dict(data)
+    np.savez(path, **arrays, colour=np.array("red"))
+    with pytest.raises(InputError, match=r"unknown field\(s\) colour"):
+        read_trial(path)
+    np.savez(path, **(arrays | {"metadata": np.array("{nope")}))
+    with pytest.raises(InputError, match="field 'metadata' is not valid JSON"):
+        read_trial(path)
+    np.savez(path, **{k: v for k, v in arrays.items() if k != "moment_nm"})
+    with pytest.raises(InputError, match="force_n comes with moment_nm and point_m; one is missing"):
+        read_trial(path)
+
+
+def test_more_malformed_csv_files(tmp_path):
+    path = tmp_path / "x.csv"
+    header = "time_s,HEEL_x_m,HEEL_y_m,HEEL_z_m\n"
+    cases = [
+        ("# only a comment\n", r"no header row \(expected time_s"),
+        (header + "0,1,2\n", "data row 1 has 3 cells, the header 4"),
+        (header, "no data rows"),
+        ("# metadata: {oops\n" + header + "0,0,0,0\n0.01,0,0,0\n", "the '# metadata:' comment is not valid JSON"),
+        (header + "0,0,0,0\n-0.01,0,0,0\n-0.02,0,0,0\n", "the time column does not increase"),
+    ]
+    for text, match in cases:
+        path.write_text(text)
+        with pytest.raises(InputError, match=match):
+            read_trial(path)
+
+
+def test_small_views_and_reprs(tmp_path):
+    trial = make_trial(wrench=None, emg=False)
+    assert trial.wrench is None and trial.emg_time_s is None and "emg=none" in repr(trial)
+    assert write_trial(trial, tmp_path / "t.trc") == (tmp_path / "t.trc",)  # no wrench: no .mot
+    assert not (tmp_path / "t.mot").exists()
+    w = Wrench(force_n=np.zeros((2, 3)), moment_nm=np.zeros((2, 3)), point_m=np.zeros((2, 3)))
+    assert repr(w) == "Wrench(n_frames=2)"

@@ -29,7 +29,7 @@ from lowlimb.wrapping import Cylinder, WrapResult, path_points, wrap, wrap_batch
 # No example database (tests must not write into the work tree) and no "explain" phase
 # (it imports libcst, whose DeprecationWarning breaks failure reports under -W error).
 SETTINGS = settings(
-    max_examples=40,
+    max_examples=60,
     deadline=None,
     database=None,
     phases=[Phase.explicit, Phase.generate, Phase.shrink],
@@ -110,7 +110,9 @@ def wrap_family_length(lp, lq, radius, sense) -> float:
                        constraints=[{"type": "ineq", "fun": visible}],
                        options={"ftol": 1e-16, "maxiter": 1000})
         u = res.x
-    assert min(visible(u)) > -1e-9, "oracle left the admissible set"
+    # SLSQP may overshoot a tangent point by an angle ~ R/l times this slack; the length
+    # is cubic-flat there, so a 1e-6 slack moves it by far less than 1e-15 m.
+    assert min(visible(u)) > -1e-6, "oracle left the admissible set"
     return float(res.fun) * r
 
 
@@ -574,7 +576,10 @@ def test_invalid_cylinder_raises_model_error(kwargs, match):
 
 @pytest.mark.parametrize(
     ("kwargs", "match"),
-    [({"radius_m": "0.03"}, "radius_m must be a real number"), ({"side": 0.5}, "side must be an int")],
+    [
+        ({"radius_m": "0.03"}, "radius_m must be a real number"),
+        ({"side": 0.5}, "side must be an int"),
+    ],
 )
 def test_wrong_types_raise_type_error(kwargs, match):
     args = {"point_m": [0.0, 0.0, 0.0], "axis": [0.0, 0.0, 1.0], "radius_m": 0.03} | kwargs

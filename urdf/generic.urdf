@@ -7,23 +7,23 @@
   <joint name="hip_adduction" type="revolute"><parent link="hip_flexion_link"/><child link="hip_adduction_link"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="1.0 0 0"/><limit lower="-1.0471975511965976" upper="1.0471975511965976" effort="1000" velocity="20"/></joint>
   <joint name="hip_rotation" type="revolute"><parent link="hip_adduction_link"/><child link="femur"/><origin xyz="0 0 0" rpy="0 0 0"/><axis xyz="0 1.0 0"/><limit lower="-1.0471975511965976" upper="1.0471975511965976" effort="1000" velocity="20"/></joint>
   <link name="acl_rod"><inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="1e-06"/><inertia ixx="1e-10" ixy="0" ixz="0" iyy="1e-10" iyz="0" izz="1e-10"/></inertial></link>
-  <joint name="knee_acl_femur" type="revolute"><parent link="femur"/><child link="acl_rod"/><origin xyz="-0.015585413381425743 -0.4106726448485335 0.009288964057518593" rpy="-3.08206265167973 -0.10040852892296638 -0.005974269137534969"/><axis xyz="0 0 1.0"/><limit lower="-3.141592653589793" upper="3.141592653589793" effort="1000" velocity="20"/></joint>
+  <joint name="knee_acl_femur" type="revolute"><parent link="femur"/><child link="acl_rod"/><origin xyz="-0.015593547714002245 -0.4107433473928101 0.009283949046269394" rpy="-3.08206265167973 -0.10040852892296638 -0.005974269137534969"/><axis xyz="0 0 1.0"/><limit lower="-3.141592653589793" upper="3.141592653589793" effort="1000" velocity="20"/></joint>
   <link name="tibia_plane"></link>
-  <joint name="knee_acl_tibia" type="revolute"><parent link="acl_rod"/><child link="tibia_plane"/><origin xyz="0.031980549393186855 0.021049085803153816 0" rpy="0 0 0"/><axis xyz="0 0 1.0"/><limit lower="-3.141592653589793" upper="3.141592653589793" effort="1000" velocity="20"/></joint>
+  <joint name="knee_acl_tibia" type="revolute"><parent link="acl_rod"/><child link="tibia_plane"/><origin xyz="0.031977480745387026 0.021019897783720997 0" rpy="0 0 0"/><axis xyz="0 0 1.0"/><limit lower="-3.141592653589793" upper="3.141592653589793" effort="1000" velocity="20"/></joint>
   <link name="tibia"><inertial><origin xyz="-0.01960899910265065 -0.12723363809878127 -0.0007283819382158849" rpy="0 0 0"/><mass value="3.6"/><inertia ixx="0.04562807226985648" ixy="-0.000931185148364418" ixz="-0.0002327962870911045" iyy="0.005819907177277614" iyz="0.0014549767943194034" izz="0.04562807226985648"/></inertial><visual><origin xyz="0 0 0" rpy="0 0 0"/><geometry><mesh filename="package://example-robot-data/robots/human_description/meshes/lowerleg_mesh.STL" scale="0.0063 0.005187860325413885 0.007"/></geometry><material name="bone_lowerleg"><color rgba="0.89 0.85 0.79 0.5"/></material></visual></link>
-  <joint name="tibia_fixed" type="fixed"><parent link="tibia_plane"/><child link="tibia"/><origin xyz="-0.016827281032551947 0.011997995596265163 0.003737026208606581" rpy="3.0402251418275315 -0.021033472155055195 -0.0038152319729731206"/></joint>
+  <joint name="tibia_fixed" type="fixed"><parent link="tibia_plane"/><child link="tibia"/><origin xyz="-0.01681603672866039 0.011956308188934232 0.003737026208606581" rpy="3.0402251418275315 -0.021033472155055195 -0.0038152319729731206"/></joint>
   <link name="pcl_rod"><inertial><origin xyz="0 0 0" rpy="0 0 0"/><mass value="1e-06"/><inertia ixx="1e-10" ixy="0" ixz="0" iyy="1e-10" iyz="0" izz="1e-10"/></inertial></link>
-  <joint name="knee_pcl_femur" type="revolute"><parent link="femur"/><child link="pcl_rod"/><origin xyz="-0.005004992250523855 -0.41771695109046586 0.009940959079529039" rpy="-3.08206265167973 -0.10040852892296638 -0.005974269137534969"/><axis xyz="0 0 1.0"/><limit lower="-3.141592653589793" upper="3.141592653589793" effort="1000" velocity="20"/></joint>
+  <joint name="knee_pcl_femur" type="revolute"><parent link="femur"/><child link="pcl_rod"/><origin xyz="-0.004964374480268752 -0.41781253585942113 0.009939397576334367" rpy="-3.08206265167973 -0.10040852892296638 -0.005974269137534969"/><axis xyz="0 0 1.0"/><limit lower="-3.141592653589793" upper="3.141592653589793" effort="1000" velocity="20"/></joint>
   <link name="site_pcl_rod_tip"></link>
-  <joint name="site_pcl_rod_tip_fixed" type="fixed"><parent link="pcl_rod"/><child link="site_pcl_rod_tip"/><origin xyz="-0.016649649307403487 0.02402820674962134 0" rpy="0 0 0"/></joint>
+  <joint name="site_pcl_rod_tip_fixed" type="fixed"><parent link="pcl_rod"/><child link="site_pcl_rod_tip"/><origin xyz="-0.016686839230566124 0.02383112956892585 0" rpy="0 0 0"/></joint>
   <link name="site_tibia_pcl"></link>
-  <joint name="site_tibia_pcl_fixed" type="fixed"><parent link="tibia"/><child link="site_tibia_pcl"/><origin xyz="-0.021234780855535918 0.001762408523685699 0.003487392921726366" rpy="0 0 0"/></joint>
+  <joint name="site_tibia_pcl_fixed" type="fixed"><parent link="tibia"/><child link="site_tibia_pcl"/><origin xyz="-0.021230760077684225 0.0018634316522255778 0.0034977536243436195" rpy="0 0 0"/></joint>
   <link name="site_tibia_acl"></link>
-  <joint name="site_tibia_acl_fixed" type="fixed"><parent link="tibia"/><child link="site_tibia_acl"/><origin xyz="0.016790604534095633 0.01145845755326963 0.005277688891912699" rpy="0 0 0"/></joint>
+  <joint name="site_tibia_acl_fixed" type="fixed"><parent link="tibia"/><child link="site_tibia_acl"/><origin xyz="0.016779203787646215 0.011417051390201216 0.005273236146654713" rpy="0 0 0"/></joint>
   <link name="site_femur_acl"></link>
-  <joint name="site_femur_acl_fixed" type="fixed"><parent link="femur"/><child link="site_femur_acl"/><origin xyz="-0.015585413381425743 -0.4106726448485335 0.009288964057518593" rpy="0 0 0"/></joint>
+  <joint name="site_femur_acl_fixed" type="fixed"><parent link="femur"/><child link="site_femur_acl"/><origin xyz="-0.015593547714002245 -0.4107433473928101 0.009283949046269394" rpy="0 0 0"/></joint>
   <link name="site_femur_pcl"></link>
-  <joint name="site_femur_pcl_fixed" type="fixed"><parent link="femur"/><child link="site_femur_pcl"/><origin xyz="-0.005004992250523855 -0.41771695109046586 0.009940959079529039" rpy="0 0 0"/></joint>
+  <joint name="site_femur_pcl_fixed" type="fixed"><parent link="femur"/><child link="site_femur_pcl"/><origin xyz="-0.004964374480268752 -0.41781253585942113 0.009939397576334367" rpy="0 0 0"/></joint>
   <link name="site_knee_plane"></link>
   <joint name="site_knee_plane_fixed" type="fixed"><parent link="femur"/><child link="site_knee_plane"/><origin xyz="-0.013593 -0.409499 0.00956" rpy="-3.08206265167973 -0.10040852892296638 -0.005974269137534969"/></joint>
   <link name="patella_hinge_link"></link>

@@ -1,0 +1,55 @@
+"""Shared fixtures: the generic subject's models, loaded once per test session.
+
+A :class:`~lowlimb.model.LimbModel` is immutable, so one per session is safe.  A
+:class:`~lowlimb.model.LimbData` is a mutable workspace: the session-scoped data fixtures
+are shared by every test that asks for them, so a test must copy what it keeps
+(``closure_q`` returns a *view* of ``data.q``) and must not assume anything about the
+state a previous test left in them.  A test that needs a private workspace calls
+``lowlimb.model.create_data`` itself.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from lowlimb import model as lm
+from lowlimb import subject as subj
+
+
+@pytest.fixture(scope="session")
+def generic_subject():
+    """The built-in generic subject (TLEM 1 at its own size, 75 kg, male, right leg)."""
+    return subj.generic()
+
+
+@pytest.fixture(scope="session")
+def generic_model():
+    """The committed generic model (``urdf/generic.urdf``), fixed pelvis."""
+    return lm.load_model("generic")
+
+
+@pytest.fixture(scope="session")
+def generic_data(generic_model):
+    return lm.create_data(generic_model)
+
+
+@pytest.fixture(scope="session")
+def floating_model():
+    """The committed generic model with a free-flyer pelvis."""
+    return lm.load_model("generic", floating=True)
+
+
+@pytest.fixture(scope="session")
+def floating_data(floating_model):
+    return lm.create_data(floating_model)
+
+
+@pytest.fixture(scope="session")
+def left_model():
+    """The generic subject's left leg (the mirror image), built in memory, fixed pelvis."""
+    return lm.load_model(subj.generic("left"))
+
+
+@pytest.fixture(scope="session")
+def left_data(left_model):
+    return lm.create_data(left_model)
