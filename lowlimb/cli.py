@@ -252,6 +252,105 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def cmd_calibrate(args) -> int:
+    from calibration.bundle import write_bundle
+    from calibration.calibrate import calibrate
+
+    from .muscles import build_muscles
+    from .model import model_from_subject
+    from .tables import Workspace, build_tables
+    from .trial import load_marker_map, read_trial
+
+    def rd(p):
+        return read_trial(p, marker_map=args.marker_map, side=args.side, force_plate=None) if p else None
+
+    static, hip, knee = rd(args.static), rd(args.hip), rd(args.knee)
+    thigh = None
+    if args.thigh_markers:
+        thigh = [x.strip() for x in args.thigh_markers.split(",") if x.strip()]
+    elif args.marker_map:
+        mm = load_marker_map(args.marker_map, args.side)
+        thigh = list(mm.clusters.get("femur", ())) or None
+    elif hip is not None:
+        thigh = [n for n in hip.landmark_names if "THI" in n.upper()] or None
+    t0 = time.perf_counter()
+    cal = calibrate(static, hip, knee, mass_kg=args.mass_kg, height_m=args.height_m, sex=args.sex, side=args.side,
+                    name=args.name, thigh_markers=thigh)
+    t_cal = time.perf_counter() - t0
+    subj = cal.subject
+    model = model_from_subject(subj, floating=True)
+    ms = build_muscles(subj, args.muscle_set)
+    ws = Workspace.default()
+    if args.knee_step_deg:
+        lim = dict(ws.limits)
+        lim["knee_flexion"] = (lim["knee_flexion"][0], lim["knee_flexion"][1], math.radians(args.knee_step_deg))
+        ws = Workspace(lim)
+    if args.coarse_tables:
+        ws = Workspace.from_degrees(hip_flexion=(-10, 120, 10), hip_adduction=(-10, 10, 10), hip_rotation=(-10, 10, 10),
+                                    knee_flexion=(0, 120, 5), ankle_flexion=(-30, 40, 10))
+    tables = build_tables(model, ms, ws, progress=not args.quiet)
+    inputs = {k: v for k, v in (("static", args.static), ("hip", args.hip), ("knee", args.knee)) if v}
+    out = write_bundle(args.out, subj, ms, tables, cal.report, inputs=inputs)
+    r = cal.report
+    print(f"calibrated {subj.name} ({subj.side}, {subj.mass_kg:g} kg) in {t_cal:.2f} s; bundle → {out}")
+    print(f"  HJC in pelvis (m): {np.round(r['hjc_in_pelvis_m'], 4).tolist()}  [{r['hjc']['method']}]")
+    if "residual_rms_m" in r["hjc"]:
+        print(f"    residual {r['hjc']['residual_rms_m'] * 1e3:.2f} mm, SE {np.round(np.array(r['hjc']['standard_error_m']) * 1e3, 2).tolist()} mm, "
+              f"range {r['hjc']['range_deg']['min_principal']:.0f}°; plain algebraic differs by {r['hjc']['difference_to_plain_m'] * 1e3:.2f} mm")
+    f = r["fourbar"]
+    print(f"  four-bar [{r['fourbar_method']}]: ACL {f['acl_length_m'] * 1e3:.1f} mm, PCL {f['pcl_length_m'] * 1e3:.1f} mm, "
+          f"fit RMS {f['fit_rms_m'] * 1e3:.2f} mm")
+    print("  segment lengths (m): " + ", ".join(f"{k} {v:.4f}" for k, v in r["segment_lengths_m"].items()))
+    print("  scale factors (diag): " + ", ".join(f"{k} {np.round(v, 3).tolist()}" for k, v in r["scale_factors"].items()))
+    print("  masses (kg): " + ", ".join(f"{k} {v:.3f}" for k, v in r["masses_kg"].items()))
+    print(f"  tables: {tables.n_values} values in {tables.build_seconds:.1f} s")
+    return 0
+
+
+def cmd_simulate(args) -> int:
+    from .model import model_from_subject
+    from .simulate import calibration_trials, robot_knee_exercise, squat, virtual_subject, add_landmark_noise
+    from .trial import write_trial
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    if args.subject == "virtual":
+        subj = virtual_subject(seed=args.seed)
+    else:
+        from .bundle import load_subject
+
+        subj = load_subject(args.subject, floating=True).model.subject
+    model = model_from_subject(subj, floating=True)
+    if args.kind == "calibration":
+        from calibration.calibrate import calibration_report
+
+        trials = calibration_trials(model, noise_m=args.noise_mm * 1e-3, seed=args.seed)
+        for k, tr in trials.items():
+            write_trial(tr, out / f"{k}.c3d")
+            write_trial(tr, out / f"{k}.npz")
+        (out / "subject_truth.json").write_text(json.dumps(calibration_report(subj), indent=1) + "\n")
+        print(f"wrote static/hip/knee (.c3d, .npz) and subject_truth.json to {out}")
+        return 0
+    if args.kind == "squat":
+        sim = squat(model, load_kg=args.load_kg, cycles=args.cycles, period_s=args.period_s, rate_hz=args.rate_hz)
+    else:
+        sim = robot_knee_exercise(model, cycles=args.cycles, period_s=args.period_s, resist_nm=args.resist_nm,
+                                  rate_hz=args.rate_hz)
+    tr = sim.trial
+    if args.noise_mm > 0:
+        tr = add_landmark_noise(tr, args.noise_mm * 1e-3, seed=args.seed)
+    write_trial(tr, out / f"{args.kind}.c3d")
+    write_trial(tr, out / f"{args.kind}.npz")
+    with open(out / "truth.csv", "w", encoding="utf-8") as fh:
+        names = ["hip_flexion", "hip_adduction", "hip_rotation", "knee_flexion", "ankle_flexion"]
+        fh.write("time_s," + ",".join(f"q_{n}_rad" for n in names) + ",tau_knee_nm,tau_inertia_knee_nm,status\n")
+        for i in range(tr.n_frames):
+            fh.write(f"{tr.time_s[i]!r}," + ",".join(repr(float(v)) for v in sim.y[i]) +
+                     f",{sim.tau_knee_nm[i]!r},{sim.tau_inertia_nm[i]!r},ok\n")
+    print(f"wrote {args.kind}.c3d, {args.kind}.npz and truth.csv ({tr.n_frames} frames) to {out}")
+    return 0
+
+
 def cmd_view(args) -> int:
     from . import viewer
 
@@ -309,6 +408,37 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--window", type=int, default=11, help="local cubic fit window (FDM), samples")
     e.add_argument("--muscle-set", default="paper18")
     e.set_defaults(func=cmd_estimate)
+
+    c = sub.add_parser("calibrate", help="calibrate a subject from static / hip / knee trials into a bundle")
+    c.add_argument("--static", required=True)
+    c.add_argument("--hip", help="hip functional trial (star arcs + circumduction); without it a regression HJC")
+    c.add_argument("--knee", help="knee flexion–extension trial; without it the generic four-bar scaled")
+    c.add_argument("--mass-kg", type=float, required=True)
+    c.add_argument("--height-m", type=float)
+    c.add_argument("--sex", default="male", choices=["male", "female"])
+    c.add_argument("--side", default="right", choices=["right", "left"])
+    c.add_argument("--marker-map")
+    c.add_argument("--thigh-markers", help="comma-separated thigh cluster markers for the functional HJC")
+    c.add_argument("--name", default="subject")
+    c.add_argument("--muscle-set", default="paper18")
+    c.add_argument("--knee-step-deg", type=float)
+    c.add_argument("--coarse-tables", action="store_true", help="a coarse table grid (quick tests)")
+    c.add_argument("--quiet", action="store_true")
+    c.add_argument("--out", required=True)
+    c.set_defaults(func=cmd_calibrate)
+
+    sm = sub.add_parser("simulate", help="synthetic trials of a virtual subject (truth known)")
+    sm.add_argument("kind", choices=["calibration", "squat", "robot"])
+    sm.add_argument("--subject", default="virtual", help="'virtual' (a known virtual subject), 'generic' or a bundle")
+    sm.add_argument("--seed", type=int, default=0)
+    sm.add_argument("--load-kg", type=float, default=0.0)
+    sm.add_argument("--cycles", type=int, default=2)
+    sm.add_argument("--period-s", type=float, default=4.0)
+    sm.add_argument("--rate-hz", type=float, default=100.0)
+    sm.add_argument("--resist-nm", type=float, default=20.0)
+    sm.add_argument("--noise-mm", type=float, default=0.0)
+    sm.add_argument("--out", required=True)
+    sm.set_defaults(func=cmd_simulate)
 
     v = sub.add_parser("view", help="inspect a subject (and a trial) with meshcat in a browser")
     v.add_argument("subject")

@@ -277,3 +277,135 @@ def robot_knee_exercise(
     )
     base_q = np.tile(base, (n, 1))
     return SimulatedTrial(trial, Y, base_q, tau_k, tau_i)
+
+
+# --------------------------------------------------------------------------------------
+# Calibration trials
+# --------------------------------------------------------------------------------------
+
+#: Technical cluster markers (segment frame, m) carried by the simulated subject: three on
+#: the thigh and three on the shank, as rigid plates would (names are lab-style).
+CLUSTER_MARKERS = {
+    "THIGH1": ("femur", (0.060, -0.180, 0.055)),
+    "THIGH2": ("femur", (0.055, -0.260, 0.070)),
+    "THIGH3": ("femur", (0.020, -0.220, 0.085)),
+    "SHANK1": ("tibia", (0.045, -0.120, 0.050)),
+    "SHANK2": ("tibia", (0.040, -0.200, 0.060)),
+    "SHANK3": ("tibia", (0.010, -0.160, 0.070)),
+}
+
+
+def _markers_at(model, data, q, names) -> np.ndarray:
+    """Landmarks (16) then the named cluster markers, world, at ``q``."""
+    lm = landmarks_at(model, data, q)
+    pm, pd = model.pin_model, data.pin_data
+    s = model.subject.side_sign
+    extra = []
+    for n in names:
+        seg, p = CLUSTER_MARKERS[n]
+        p = np.array(p, float)
+        p[2] *= s
+        extra.append(pin.updateFramePlacement(pm, pd, model.frame_id[seg]).act(p))
+    return np.concatenate([lm, np.array(extra).reshape(-1, 3)]) if extra else lm
+
+
+def _trial_from_q(model, qs, rate_hz, kind, *, noise_m=0.0, seed=0, extra=tuple(CLUSTER_MARKERS)) -> Trial:
+    data = create_data(model)
+    pts = np.array([_markers_at(model, data, q, extra) for q in qs])
+    if noise_m > 0:
+        pts = pts + np.random.default_rng(seed).normal(0.0, noise_m, pts.shape)
+    n = len(qs)
+    return Trial(time_s=np.arange(n) / rate_hz, rate_hz=rate_hz, landmark_names=tuple(LANDMARKS) + tuple(extra),
+                 landmarks_m=pts, metadata={"kind": kind, "subject": model.subject.name, "side": model.subject.side,
+                                            "noise_m": noise_m})
+
+
+def calibration_trials(
+    model,
+    *,
+    noise_m: float = 0.0,
+    seed: int = 0,
+    hip_range_deg: float = 40.0,
+    knee_range_deg: tuple[float, float] = (2.0, 110.0),
+    rate_hz: float = 100.0,
+) -> dict:
+    """The three calibration trials of a (floating-base) subject model.
+
+    - ``static``: 1 s of standing (all joints 0, pelvis upright), all landmarks and clusters;
+    - ``hip``: star arcs in 8 directions of ±``hip_range_deg`` (flexion/adduction plane)
+      followed by a circumduction of that amplitude (Camomilla et al. 2006), knee straight;
+    - ``knee``: two flexion–extension cycles over ``knee_range_deg``, hip and ankle still.
+
+    Returns a dict of :class:`~lowlimb.trial.Trial` (landmarks only; no forces).
+    """
+    if not model.floating:
+        raise InputError("calibration_trials() needs a floating-base model")
+    data = create_data(model)
+    base = _pose_q(_RX90, np.array([0.0, 0.0, 0.95]))
+    A = math.radians(hip_range_deg)
+    # static
+    q0 = closure_q(model, data, np.zeros(5), base_q=base).copy()
+    static = [q0] * int(rate_hz)
+    # hip star arcs: out and back in 8 directions, 1.5 s each, then 4 s of circumduction
+    hip = []
+    for k in range(8):
+        ang = k * math.pi / 4
+        for t in np.arange(0, 1.5, 1 / rate_hz):
+            s = math.sin(math.pi * t / 1.5)
+            y = np.array([A * s * math.cos(ang), A * s * math.sin(ang), 0.0, 0.0, 0.0])
+            hip.append(closure_q(model, data, y, base_q=base).copy())
+    for t in np.arange(0, 4.0, 1 / rate_hz):
+        a = 2 * math.pi * t / 4.0
+        y = np.array([A * math.cos(a), A * math.sin(a), 0.0, 0.0, 0.0])
+        hip.append(closure_q(model, data, y, base_q=base).copy())
+    # knee flexion–extension
+    lo, hi = (math.radians(x) for x in knee_range_deg)
+    knee = []
+    for t in np.arange(0, 8.0, 1 / rate_hz):
+        phi = lo + (hi - lo) * (1 - math.cos(2 * math.pi * t / 4.0)) / 2
+        knee.append(closure_q(model, data, np.array([0.0, 0.0, 0.0, phi, 0.0]), base_q=base).copy())
+    return {
+        "static": _trial_from_q(model, static, rate_hz, "static", noise_m=noise_m, seed=seed),
+        "hip": _trial_from_q(model, hip, rate_hz, "hip_functional", noise_m=noise_m, seed=seed + 1),
+        "knee": _trial_from_q(model, knee, rate_hz, "knee_functional", noise_m=noise_m, seed=seed + 2),
+    }
+
+
+def virtual_subject(*, seed: int = 0, side: str = "right", sex: str = "male", mass_kg: float = 78.0):
+    """A known subject that differs from the generic one: its own segment proportions
+    (anisotropic per-segment scaling of TLEM's landmarks), its own hip joint centre and its
+    own crossed four-bar (the generic one perturbed and re-scaled).  Returns a Subject."""
+    from dataclasses import replace
+
+    from .fourbar import FourBar
+    from .subject import generic, generic_tibia_reference, make_subject
+
+    rng = np.random.default_rng(seed)
+    g = generic(side)
+    # per-segment anisotropic scale in the segment frames
+    sc = {s: np.diag(rng.uniform(0.97, 1.10, 3)) for s in ("pelvis", "femur", "tibia", "foot")}
+    # place the generic segments at their reference posture and scale their landmarks
+    from .anatomy import Placement
+
+    knee = g.knee
+    femur = Placement(np.eye(3), sc["pelvis"] @ g.hjc_in_pelvis_m)
+    tib = femur * Placement(knee.femur_M_tibia_ref.rotation, sc["femur"] @ knee.femur_M_tibia_ref.translation_m)
+    foot = tib * Placement(g.ankle.tibia_M_foot_ref.rotation, sc["tibia"] @ g.ankle.tibia_M_foot_ref.translation_m)
+    place = {"pelvis": Placement.identity(), "femur": femur, "tibia": tib, "foot": foot}
+    lm = {}
+    for seg in ("pelvis", "femur", "tibia", "foot"):
+        for k, v in g.segments[seg].landmarks_m.items():
+            lm[k] = place[seg].act(sc[seg] @ v)
+    hjc = sc["pelvis"] @ g.hjc_in_pelvis_m + rng.normal(0, 0.004, 3)
+    base = make_subject(mass_kg, None, sex, side, name=f"virtual{seed}", landmarks_m=lm, hjc_in_pelvis_m=hjc)
+    # its own four-bar: generic attachments scaled and moved by a few mm
+    fb0 = base.knee.fourbar
+    four = FourBar(
+        acl_femur_m=fb0.acl_femur_m + rng.uniform(-0.002, 0.002, 2),
+        pcl_femur_m=fb0.pcl_femur_m + rng.uniform(-0.002, 0.002, 2),
+        acl_tibia_m=fb0.acl_tibia_m + rng.uniform(-0.002, 0.002, 2),
+        pcl_tibia_m=fb0.pcl_tibia_m + rng.uniform(-0.002, 0.002, 2),
+    )
+    del generic_tibia_reference
+    return make_subject(mass_kg, None, sex, side, name=f"virtual{seed}", landmarks_m=lm, hjc_in_pelvis_m=hjc,
+                        fourbar=four, plane_M_tibia_ref=base.knee.plane_M_tibia_ref, fourbar_fit_rms_m=0.0)

@@ -245,10 +245,15 @@ def find_chromium(explicit: str | os.PathLike | None = None) -> str:
 
 
 def _import_meshcat():
+    import warnings
+
     try:
-        import meshcat  # noqa: F401
-        import meshcat.animation
-        import meshcat.geometry
+        with warnings.catch_warnings():
+            # meshcat 0.3 imports pyzmq's deprecated zmq.eventloop.ioloop
+            warnings.simplefilter("ignore", DeprecationWarning)
+            import meshcat  # noqa: F401
+            import meshcat.animation
+            import meshcat.geometry
         import umsgpack  # noqa: F401
         import zmq  # noqa: F401
     except ImportError as e:  # pragma: no cover - meshcat is a declared dependency
@@ -333,6 +338,24 @@ def _matrices(R: np.ndarray, p: np.ndarray, s: np.ndarray) -> np.ndarray:
     return M
 
 
+def _msgpack_str(text: str) -> bytes:
+    b = text.encode("utf-8")
+    n = len(b)
+    if n < 32:
+        return bytes([0xA0 | n]) + b
+    if n < 256:
+        return bytes([0xD9, n]) + b
+    if n < 65536:
+        return bytes([0xDA]) + n.to_bytes(2, "big") + b
+    return bytes([0xDB]) + n.to_bytes(4, "big") + b
+
+
+def _transform_prefix(path: str) -> bytes:
+    """msgpack of a set_transform command up to its 16 matrix entries."""
+    return (b"\x83" + _msgpack_str("type") + _msgpack_str("set_transform") + _msgpack_str("path") + _msgpack_str(path)
+            + _msgpack_str("matrix") + b"\xdc\x00\x10")
+
+
 def _safe_name(name: str) -> str:
     return re.sub(r"[/\s]+", "_", str(name)) or "_"
 
@@ -407,20 +430,25 @@ class _SceneRecord:
 
     def __init__(self):
         self.root = self._node()
+        self._nodes: dict = {}
 
     @staticmethod
     def _node():
         return {"children": {}, "object": None, "transform": None, "properties": {}, "animation": None}
 
     def _find(self, path: str):
-        node = self.root
-        for part in path.split("/"):
-            if part:
-                node = node["children"].setdefault(part, self._node())
+        node = self._nodes.get(path)
+        if node is None:
+            node = self.root
+            for part in path.split("/"):
+                if part:
+                    node = node["children"].setdefault(part, self._node())
+            self._nodes[path] = node
         return node
 
     def apply(self, kind: str, path: str, data: bytes, key: str | None = None) -> None:
         if kind == "delete":
+            self._nodes.clear()
             parts = [p for p in path.split("/") if p]
             if not parts:
                 self.root = self._node()
@@ -471,6 +499,22 @@ class _Link:
         self.timeout_ms = int(timeout_s * 1000)
         self._sock = None
         self._connect()
+        self.batch = False
+
+    def probe_batch(self) -> bool:
+        """Whether the server takes ``lowlimb_batch`` (ours does; a plain meshcat server
+        answers "error: unrecognized comand" and gets one message per command)."""
+        self.batch = self.request([[b"lowlimb_batch"]])[0] == b"ok"
+        return self.batch
+
+    def send_commands(self, cmds: list) -> list[bytes]:
+        """Send (kind, path, data) commands; returns the replies (b"ok" each)."""
+        if self.batch:
+            frames = [b"lowlimb_batch"]
+            for kind, path, data in cmds:
+                frames += [kind.encode(), path.encode(), data]
+            return self.request([frames])
+        return self.request([[kind.encode(), path.encode(), data] for kind, path, data in cmds])
 
     def _connect(self):
         zmq = self._zmq
@@ -678,6 +722,7 @@ class Viewer:
         self.zmq_url: str | None = None
         self._closed = False
         self._sent_cache: dict = {}
+        self._prefix_cache: dict = {}
         self._n_muscles = 0 if self._muscles is None else len(self._muscles.names)
         self._forces = np.full(self._n_muscles, np.nan)
         self._measured: dict = {}
@@ -706,6 +751,7 @@ class Viewer:
                     self._server = _Server(port=port, timeout_s=timeout_s)
                     self._link = _Link(self._server.zmq_url, timeout_s)
                     self.url, self.zmq_url = self._server.web_url, self._server.zmq_url
+                self._link.probe_batch()
             self._build_scene(show_cylinders=show_cylinders)
             self.show(self._neutral_q())
         except BaseException:
@@ -1014,8 +1060,25 @@ class Viewer:
         return umsgpack.packb(d)
 
     def _c_transform(self, path: str, M: np.ndarray):
-        return ("set_transform", path, self._pack({"type": "set_transform", "path": path,
-                                                   "matrix": [float(x) for x in np.asarray(M).T.ravel()]}), None)
+        return self._c_transforms([path], np.asarray(M, float)[None])[0]
+
+    def _c_transforms(self, paths: list, Ms: np.ndarray) -> list:
+        """set_transform commands, msgpack written by hand (umsgpack is pure Python and
+        was two thirds of a frame's cost): the same bytes as ``umsgpack.packb`` of
+        ``{"type": "set_transform", "path": p, "matrix": [16 doubles, column-major]}``."""
+        n = len(paths)
+        body = np.empty((n, 16, 9), dtype=np.uint8)
+        body[:, :, 0] = 0xCB
+        body[:, :, 1:] = np.ascontiguousarray(np.transpose(Ms, (0, 2, 1)).reshape(n, 16)).astype(">f8").view(
+            np.uint8).reshape(n, 16, 8)
+        out = []
+        cache = self._prefix_cache
+        for i, path in enumerate(paths):
+            pre = cache.get(path)
+            if pre is None:
+                pre = cache[path] = _transform_prefix(path)
+            out.append(("set_transform", path, pre + body[i].tobytes(), None))
+        return out
 
     def _c_object(self, path: str, data: dict):
         return ("set_object", path, self._pack({"type": "set_object", "object": data, "path": path}), None)
@@ -1033,8 +1096,7 @@ class Viewer:
         for kind, path, data, key in cmds:
             self._record.apply(kind, path, data, key)
         if self._link is not None and cmds:
-            frames = [[kind.encode(), path.encode(), data] for kind, path, data, _ in cmds]
-            replies = self._link.request(frames)
+            replies = self._link.send_commands([(kind, path, data) for kind, path, data, _ in cmds])
             bad = [r for r in replies if r != b"ok"]
             if bad:
                 raise LowLimbError(f"the meshcat server refused a command: {bad[0][:200]!r}")
@@ -1229,8 +1291,7 @@ class Viewer:
 
     def _frame_commands(self, frame, force_range) -> list:
         names, Rs, ps, ss, visible, colors, _ = frame
-        Ms = _matrices(Rs, ps, ss)
-        cmds = [self._c_transform(n, Ms[i]) for i, n in enumerate(names)]
+        cmds = self._c_transforms(names, _matrices(Rs, ps, ss))
         cmds += [self._c_property(p, "visible", bool(v)) for p, v in visible.items()]
         for m, rgb in colors.items():
             cmds.append(self._c_property(f"{SCENE_ROOT}/muscles/{_safe_name(m)}", "color",
@@ -1650,6 +1711,51 @@ def view_main(subject_path_or_generic, *, trial_q=None, times=None, html_out=Non
 # --------------------------------------------------------------------------------------
 
 
+def _frame_batch(datas: list) -> bytes:
+    """Several meshcat commands in one websocket message: 0x00, then per command a 4-byte
+    big-endian length and its msgpack bytes (a msgpack command never starts with 0x00)."""
+    parts = [b"\x00"]
+    for d in datas:
+        parts += [len(d).to_bytes(4, "big"), d]
+    return b"".join(parts)
+
+
+#: The live page: meshcat's index.html, plus the decoder of batched messages.
+_LIVE_PAGE = """<!DOCTYPE html>
+<html>
+<head><meta charset="utf-8"><title>lowlimb viewer</title>
+<style>body { margin: 0; } #meshcat-pane { width: 100vw; height: 100vh; overflow: hidden; }</style></head>
+<body>
+<div id="meshcat-pane"></div>
+<script type="text/javascript" src="main.min.js"></script>
+<script>
+var viewer = new MeshCat.Viewer(document.getElementById("meshcat-pane"));
+viewer.lowlimb_commands = 0;
+viewer.handle_command_message = function (message) {
+  this.num_messages_received++;
+  const buf = new Uint8Array(message.data);
+  if (buf.length > 0 && buf[0] === 0) {
+    const dv = new DataView(message.data);
+    let i = 1;
+    while (i + 4 <= buf.length) {
+      const n = dv.getUint32(i);
+      i += 4;
+      this.handle_command_bytearray(buf.slice(i, i + n));
+      i += n;
+      this.lowlimb_commands++;
+    }
+  } else {
+    this.handle_command_bytearray(buf);
+    this.lowlimb_commands++;
+  }
+};
+viewer.connect();
+</script>
+</body>
+</html>
+"""
+
+
 def _serve_meshcat(argv: list[str]) -> int:
     """Run meshcat's ZMQ/websocket bridge on 127.0.0.1 (child process of a Viewer)."""
     import argparse
@@ -1670,41 +1776,98 @@ def _serve_meshcat(argv: list[str]) -> int:
         def listen(self, port, address=None, **kwargs):  # meshcat would listen on every interface
             return super().listen(port, address="127.0.0.1", **kwargs)
 
+    class Index(tornado.web.RequestHandler):
+        def get(self):
+            self.set_header("Cache-Control", "no-store")
+            self.set_header("Content-Type", "text/html; charset=utf-8")
+            self.write(_LIVE_PAGE)
+
+    class NoFavicon(tornado.web.RequestHandler):
+        def get(self):  # browsers ask for one; a 404 would be a console error on the page
+            self.set_status(204)
+
     class Bridge(zs.ZMQWebSocketBridge):
         def make_app(self):
             return LoopbackApp([
                 (r"/static/(.*)", zs.StaticFileHandlerNoCache, {"path": zs.VIEWER_ROOT, "default_filename": zs.VIEWER_HTML}),
+                (r"/static/(?:index\.html)?", Index),
+                (r"/favicon.ico", NoFavicon),
                 (r"/", zs.WebSocketHandler, {"bridge": self}),
             ])
 
-        def handle_zmq(self, frames):
-            if len(frames) == 3 and frames[0] == b"set_property":
+        def apply(self, cmd: bytes, path_b: bytes, data: bytes) -> bool:
+            """meshcat's command handling without reply or forwarding; False if cached."""
+            path = [x for x in path_b.decode("utf-8").split("/") if x]
+            node = zs.find_node(self.tree, path)
+            if cmd == b"set_object":
+                if node.object == data:  # meshcat's cache: same bytes, nothing to send
+                    return False
+                node.object = data
+                node.properties = []
+            elif cmd == b"set_transform":
+                node.transform = data
+            elif cmd == b"set_property":
                 # keep one value per property (meshcat appends: unbounded in a stream)
-                path = [x for x in frames[1].decode("utf-8").split("/") if x]
-                node = zs.find_node(self.tree, path)
-                key = umsgpack.unpackb(frames[2]).get("property")
+                key = umsgpack.unpackb(data).get("property")
                 node.properties = [p for p in node.properties if umsgpack.unpackb(p).get("property") != key]
+                node.properties.append(data)
+            elif cmd == b"set_animation":
+                node.animation = data
+            elif cmd == b"delete":
+                if path:
+                    parent = zs.find_node(self.tree, path[:-1])
+                    parent.pop(path[-1], None)
+                else:
+                    self.tree = zs.SceneTree()
+            else:
+                raise ValueError(cmd)
+            return True
+
+        def forward(self, datas: list) -> None:
+            if not datas or not self.websocket_pool:
+                return
+            msg = datas[0] if len(datas) == 1 else _frame_batch(datas)
+            for ws in self.websocket_pool:
+                ws.write_message(msg, binary=True)
+
+        def handle_zmq(self, frames):
+            if frames[0] == b"lowlimb_batch" and len(frames) % 3 == 1:
+                out = []
+                try:
+                    for i in range(1, len(frames), 3):
+                        if self.apply(frames[i], frames[i + 1], frames[i + 2]):
+                            out.append(frames[i + 2])
+                except (ValueError, KeyError, UnicodeDecodeError) as e:
+                    self.zmq_socket.send(f"error: {e!r}".encode())
+                    return
+                self.forward(out)  # one websocket message per frame, not one per object
+                self.zmq_socket.send(b"ok")
+                return
+            if len(frames) == 3 and frames[0].decode("utf-8", "replace") in zs.MESHCAT_COMMANDS:
+                if self.apply(frames[0], frames[1], frames[2]):
+                    self.forward([frames[2]])
+                self.zmq_socket.send(b"ok")
+                return
             super().handle_zmq(frames)
 
         def send_scene(self, websocket):
             # As _SceneRecord.commands: properties after the subtree, animations last.
-            anims = []
+            out, anims = [], []
 
             def visit(node):
                 if node.object is not None:
-                    websocket.write_message(node.object, binary=True)
+                    out.append(node.object)
                 if node.transform is not None:
-                    websocket.write_message(node.transform, binary=True)
+                    out.append(node.transform)
                 for child in node.values():
                     visit(child)
-                for p in node.properties:
-                    websocket.write_message(p, binary=True)
+                out.extend(node.properties)
                 if node.animation is not None:
                     anims.append(node.animation)
 
             visit(self.tree)
-            for x in anims:
-                websocket.write_message(x, binary=True)
+            if out or anims:
+                websocket.write_message(_frame_batch(out + anims), binary=True)
 
     bridge = Bridge(zmq_url=a.zmq_url, host="127.0.0.1", port=a.port or None)
     print(f"zmq_url={bridge.zmq_url}", flush=True)

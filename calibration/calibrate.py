@@ -1,0 +1,247 @@
+"""Offline calibration of one subject from landmark trials (paper §2.1–2.2 a–c).
+
+1. Static trial → mean landmark positions (the anatomical frames, segment lengths, Matias
+   scaling matrices).
+2. Hip functional trial → the hip joint centre in the pelvis frame, Halvorsen (2003)
+   bias-compensated least squares on the thigh markers (the femoral epicondyles plus any
+   thigh cluster markers) expressed in the pelvis frame; the plain algebraic estimate is
+   reported beside it.  Without a hip trial: a regression HJC (Harrington et al. 2007).
+3. Knee functional trial → the tibia's motion in the femur frame projected on the knee
+   plane, then the four-bar synthesis (lowlimb.fourbar) with bounds scaled to the subject.
+   Without a knee trial: the generic four-bar scaled to the subject.
+4. The ankle joint centre at the midpoint of the malleoli (lowlimb.subject).
+5. The scaled subject, its muscle paths and coefficient tables; the report.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lowlimb import fourbar as fbk
+from lowlimb.anatomy import Placement
+from lowlimb.errors import CalibrationError, InputError
+from lowlimb.geometry import axis_angle, signed_angle
+from lowlimb.kinematics import anatomical_frames
+from lowlimb.landmarks import LANDMARKS, SEGMENT_LANDMARKS
+from lowlimb.subject import Subject, fourbar_bounds, make_subject
+
+from .hjc import hjc_algebraic, hjc_halvorsen, hjc_regression
+
+__all__ = ["Calibration", "calibrate", "static_landmarks", "calibration_report", "MIN_FRAMES_KNEE"]
+
+MIN_FRAMES_KNEE = 20
+
+
+@dataclass(frozen=True)
+class Calibration:
+    """A calibrated subject and its report (JSON types, SI units)."""
+
+    subject: Subject
+    report: dict = field(default_factory=dict)
+
+
+def _need(trial, names, what: str) -> np.ndarray:
+    src = trial.metadata.get("source", trial.metadata.get("kind", what))
+    missing = [n for n in names if n not in trial.landmark_names]
+    if missing:
+        raise InputError(
+            f"{what} trial ({src}) lacks landmark(s) {', '.join(missing)} "
+            f"(has: {', '.join(trial.landmark_names)}); map the lab's names with --marker-map"
+        )
+    return trial.select(list(names))
+
+
+def static_landmarks(static) -> dict:
+    """Mean position of every canonical landmark over the static trial (NaN-aware)."""
+    pts = _need(static, LANDMARKS, "static")
+    out = {}
+    for i, n in enumerate(LANDMARKS):
+        col = pts[:, i]
+        ok = np.all(np.isfinite(col), axis=1)
+        if not ok.any():
+            raise InputError(f"landmark {n!r} is never visible in the static trial; it is needed for scaling")
+        out[n] = col[ok].mean(axis=0)
+    width = float(np.linalg.norm(out["ASIS_ipsi"] - out["ASIS_contra"]))
+    if width > 2.0:
+        raise InputError(f"static trial: inter-ASIS distance {width:.1f} m — the landmarks look like millimetres; "
+                         "read the trial with its units (or divide by 1000)")
+    return out
+
+
+def _pelvis_frames(trial, side_sign: float):
+    pts = _need(trial, SEGMENT_LANDMARKS["pelvis"], "hip")
+    L = {n: pts[:, i] for i, n in enumerate(SEGMENT_LANDMARKS["pelvis"])}
+    mid_asis = 0.5 * (L["ASIS_ipsi"] + L["ASIS_contra"])
+    mid_psis = 0.5 * (L["PSIS_ipsi"] + L["PSIS_contra"])
+    from lowlimb.kinematics import _frame
+
+    R = _frame(side_sign * (L["ASIS_ipsi"] - L["ASIS_contra"]), mid_asis - mid_psis, "zx")
+    return R, mid_asis
+
+
+def functional_hjc(hip, side: str, *, thigh_markers=None, min_range_deg: float = 20.0):
+    """Halvorsen and plain estimates of the HJC in the pelvis frame from a hip trial."""
+    s = 1.0 if side == "right" else -1.0
+    names = ["FE_lat", "FE_med"] + [n for n in (thigh_markers or []) if n in hip.landmark_names]
+    if thigh_markers:
+        absent = [n for n in thigh_markers if n not in hip.landmark_names]
+        if absent:
+            raise InputError(f"hip trial lacks thigh marker(s) {', '.join(absent)} (has: {', '.join(hip.landmark_names)})")
+    names = [n for n in names if n in hip.landmark_names]
+    if not names:
+        raise InputError("hip trial has no thigh markers (FE_lat/FE_med or a thigh cluster)")
+    if hip.n_frames < 10:
+        raise CalibrationError(f"hip trial has {hip.n_frames} frames; a functional HJC needs at least 10 (record ≥ 10 s)")
+    R, o = _pelvis_frames(hip, s)
+    pts = hip.select(names)
+    local = np.einsum("nji,nkj->nki", R, pts - o[:, None, :])
+    est = hjc_halvorsen(local, min_range_deg=min_range_deg)
+    plain = hjc_algebraic(local, check=False)
+    return est, plain, names
+
+
+def _knee_motion(knee, subject_pre: Subject, hjc_in_pelvis: np.ndarray):
+    """φ(t), tibia-origin targets in K and the reference tibia orientation in K."""
+    if knee.n_frames < MIN_FRAMES_KNEE:
+        raise CalibrationError(f"knee trial has {knee.n_frames} frames; the four-bar fit needs ≥ {MIN_FRAMES_KNEE}")
+    lm = _need(knee, LANDMARKS, "knee")
+    ok = np.all(np.isfinite(lm), axis=(1, 2))
+    if ok.sum() < MIN_FRAMES_KNEE:
+        raise CalibrationError(f"knee trial: only {int(ok.sum())} frames have every landmark; need ≥ {MIN_FRAMES_KNEE}")
+    fr = anatomical_frames(lm[ok], subject_pre.side_sign, hjc_in_pelvis)
+    F_R_T = np.einsum("nji,njk->nik", fr.femur_R, fr.tibia_R)
+    F_p_T = np.einsum("nji,nj->ni", fr.femur_R, fr.tibia_p - fr.femur_p)
+    K = subject_pre.knee.femur_M_plane
+    a = K.rotation[:, 2]
+    # flexion φ: the tibia's distal axis relative to the femur's, about the plane normal
+    phi = np.array([signed_angle(np.array([0.0, -1.0, 0.0]), R @ np.array([0.0, -1.0, 0.0]), a) for R in F_R_T])
+    K_p_T = (F_p_T - K.translation_m) @ K.rotation
+    K_R_T = np.einsum("ji,njk->nik", K.rotation, F_R_T)
+    # reference orientation: each frame's tibia turned back by −φ about K's z, averaged
+    Rs = np.array([axis_angle(np.array([0.0, 0.0, 1.0]), -p) @ R for p, R in zip(phi, K_R_T)])
+    u, _, vt = np.linalg.svd(Rs.mean(axis=0))
+    R_ref = u @ vt
+    return phi, K_p_T, R_ref
+
+
+def _coupler_point_at_zero(phi, targets):
+    """The tibia origin at φ = 0 from a quadratic fit to the least-flexed 20° of data."""
+    lo = phi.min()
+    sel = phi <= lo + math.radians(20.0)
+    if sel.sum() < 5:
+        sel = np.argsort(phi)[:5]
+    c = np.array([np.polyval(np.polyfit(phi[sel], targets[sel, j], 2), 0.0) for j in range(2)])
+    return c, float(math.degrees(lo))
+
+
+def calibrate(
+    static,
+    hip=None,
+    knee=None,
+    *,
+    mass_kg: float,
+    height_m: float | None = None,
+    sex: str = "male",
+    side: str = "right",
+    name: str = "subject",
+    thigh_markers=None,
+    synthesis_seed: int = 0,
+) -> Calibration:
+    """Calibrate a subject from its static, hip and knee trials (Trial objects).
+
+    Raises
+    ------
+    InputError
+        Missing landmarks (named), millimetres, a side that disagrees with the trials.
+    CalibrationError
+        Too few frames, too little hip motion.
+    """
+    side_l = str(side).lower()
+    for tr, what in ((static, "static"), (hip, "hip"), (knee, "knee")):
+        if tr is not None:
+            tside = tr.metadata.get("side")
+            if tside is not None and str(tside).lower() != side_l:
+                raise InputError(f"the {what} trial is of the {tside} leg but --side is {side}; calibrate each leg with its own trials")
+    lm = static_landmarks(static)
+    report: dict = {"side": side_l}
+    # --- HJC ---------------------------------------------------------------------------
+    if hip is not None:
+        est, plain, used = functional_hjc(hip, side_l, thigh_markers=thigh_markers)
+        hjc = est.center_m
+        report["hjc"] = {
+            "method": "functional, Halvorsen (2003) bias-compensated least squares",
+            "markers": used,
+            "residual_rms_m": est.residual_rms_m,
+            "standard_error_m": [float(x) for x in est.center_se_m],
+            "range_deg": {"max_pairwise": est.range_deg.max_pairwise_deg, "min_principal": est.range_deg.min_principal_deg},
+            "noise_estimate_m": getattr(est, "noise_m", None),
+            "plain_algebraic_m": [float(x) for x in plain.center_m],
+            "difference_to_plain_m": float(np.linalg.norm(plain.center_m - est.center_m)),
+        }
+    else:
+        reg = hjc_regression(lm["ASIS_ipsi"], lm["ASIS_contra"], lm["PSIS_ipsi"], lm["PSIS_contra"],
+                             method="harrington2007", side=side_l)
+        hjc = np.asarray(reg.center_in_pelvis_m, float)
+        if side_l == "left":
+            hjc = hjc * np.array([1.0, 1.0, -1.0])  # regression frame is the mirror image for the left
+        report["hjc"] = {"method": f"regression, {reg.reference}", "pelvis_width_m": reg.pelvis_width_m,
+                         "pelvis_depth_m": reg.pelvis_depth_m}
+    report["hjc_in_pelvis_m"] = [float(x) for x in hjc]
+    # --- scaled subject with the generic four-bar (gives the knee plane) ----------------
+    pre = make_subject(mass_kg, height_m, sex, side_l, name=name, landmarks_m=lm, hjc_in_pelvis_m=hjc)
+    s_knee = abs(np.linalg.det(pre.segments["femur"].scale)) ** (1.0 / 3.0)
+    if knee is not None:
+        phi, K_p_T, R_ref = _knee_motion(knee, pre, hjc)
+        c, lo_deg = _coupler_point_at_zero(phi, K_p_T[:, :2])
+        bounds = fourbar_bounds(c, scale=s_knee)
+        res = fbk.synthesize(phi, K_p_T[:, :2], c, bounds, seed=synthesis_seed)
+        plane_ref = Placement(R_ref, np.array([c[0], c[1], float(np.mean(K_p_T[:, 2]))]))
+        subj = make_subject(mass_kg, height_m, sex, side_l, name=name, landmarks_m=lm, hjc_in_pelvis_m=hjc,
+                            fourbar=res.fourbar, plane_M_tibia_ref=plane_ref, fourbar_fit_rms_m=res.rms_m)
+        report["fourbar_method"] = "functional: optimal synthesis (differential evolution + polish) on the knee trial"
+        report["knee_trial"] = {"frames": int(len(phi)), "flexion_range_deg": [float(np.degrees(phi.min())), float(np.degrees(phi.max()))],
+                                "fit_max_error_m": res.max_error_m, "extrapolated_to_zero_from_deg": lo_deg}
+    else:
+        subj = pre
+        report["fourbar_method"] = "generic four-bar scaled to the subject (no knee trial)"
+    report.update(calibration_report(subj))
+    return Calibration(subj, report)
+
+
+def calibration_report(subj: Subject) -> dict:
+    """The report keys shared with the simulator's ``subject_truth.json`` (SI units)."""
+    k = subj.knee
+    four = k.fourbar
+    K = k.femur_M_plane
+    T = k.femur_M_tibia_ref.inverse()
+
+    def fem(p2):
+        return [float(x) for x in K.act(np.array([p2[0], p2[1], 0.0]))]
+
+    def tib(p2):
+        return [float(x) for x in T.act(K.act(np.array([p2[0], p2[1], 0.0])))]
+
+    seg = subj.segments
+    return {
+        "hjc_in_pelvis_m": [float(x) for x in subj.hjc_in_pelvis_m],
+        "fourbar": {
+            "acl_femur_m": fem(four.acl_femur_m),
+            "pcl_femur_m": fem(four.pcl_femur_m),
+            "acl_tibia_m": tib(four.acl_tibia_m),
+            "pcl_tibia_m": tib(four.pcl_tibia_m),
+            "acl_length_m": float(four.acl_length_m),
+            "pcl_length_m": float(four.pcl_length_m),
+            "fit_rms_m": float(k.fit_rms_m),
+        },
+        "segment_lengths_m": {kk: float(v) for kk, v in subj.segment_lengths_m().items()},
+        "scale_factors": {s: [float(x) for x in np.diag(seg[s].scale)] for s in ("pelvis", "femur", "tibia", "foot")},
+        "masses_kg": {s: float(seg[s].mass_kg) for s in ("femur", "tibia", "foot")},
+        "ankle_joint_centre_in_tibia_m": [float(x) for x in subj.ankle.point_tibia_m],
+        "body_mass_kg": float(subj.mass_kg),
+        "height_m": float(subj.height_m),
+        "sex": subj.sex,
+        "side": subj.side,
+    }
