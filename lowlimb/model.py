@@ -39,6 +39,7 @@ import pinocchio as pin
 from . import fourbar as fbk
 from .errors import BundleError, ConvergenceError, InputError, ModelError
 from .geometry import circle_point_at_distance
+from .realtime import KneeClosure
 from .subject import Subject, subject_from_json_dict
 from .urdf import MODEL_FORMAT, MODEL_VERSION
 
@@ -117,6 +118,7 @@ class LimbModel:
     n_rows: int = 0
     lig_rot_tibia: np.ndarray = field(default=None, repr=False)
     patella_branch: int = 1
+    knee_closure: object = field(default=None, repr=False)
 
     @property
     def ny(self) -> int:
@@ -287,6 +289,7 @@ def _build(text: str, desc: dict, subject: Subject, *, floating: bool, urdf_path
         n_rows=n_rows,
         lig_rot_tibia=lig_rot,
         patella_branch=branch,
+        knee_closure=KneeClosure(subject, lig_rot, branch),
     )
     return model
 
@@ -371,41 +374,21 @@ def closure_q(
 
 
 def _analytic_knee(model: LimbModel, data: LimbData, phi: float) -> None:
-    s = model.subject
-    four = s.knee.fourbar
-    th_a, th_p = fbk.crank_angles(four, phi)
+    sol = model.knee_closure.solve(phi)
+    if sol is None:
+        raise ModelError(
+            f"the knee cannot assemble at {math.degrees(phi):.2f}° of flexion (four-bar or patellar ligament); "
+            "restrict the flexion range"
+        )
+    th_a, th_p, th, sw1, sw2 = sol
     q = data.q
     iq = model.iq
-    q[iq["knee_acl_femur"]] = float(th_a)
-    q[iq["knee_acl_tibia"]] = phi - float(th_a)
-    q[iq["knee_pcl_femur"]] = float(th_p)
-    # tibia pose in the femur at φ
-    R2, p2 = fbk.coupler_pose(four, phi)
-    knee = s.knee
-    K = knee.femur_M_plane
-    Rk = np.eye(3)
-    Rk[:2, :2] = R2
-    pk = np.array([p2[0], p2[1], 0.0])
-    ref = knee.plane_M_tibia_ref
-    R_ft = K.rotation @ (Rk @ ref.rotation)
-    p_ft = K.rotation @ (Rk @ ref.translation_m + pk) + K.translation_m
-    tt_femur = R_ft @ knee.ligament_tibia_m + p_ft
-    pr = knee.femur_M_patella_ref
-    pf = knee.patella_point_femur_m
-    apex0 = pr.act(knee.ligament_patella_m)
-    theta = circle_point_at_distance(pf, knee.patella_axis_femur, apex0, tt_femur, knee.ligament_length_m,
-                                     branch=model.patella_branch)
-    q[iq["patella_hinge"]] = theta
-    # ligament direction in the swing joint frame (at the tibial end)
-    from .geometry import axis_angle
-
-    rot = axis_angle(knee.patella_axis_femur, theta)
-    apex = pf + rot @ (apex0 - pf)
-    d_tib = R_ft.T @ (apex - p_ft) - knee.ligament_tibia_m
-    d = model.lig_rot_tibia.T @ d_tib
-    d = d / np.linalg.norm(d)
-    q[iq["ligament_swing1"]] = math.atan2(d[1], d[0])
-    q[iq["ligament_swing2"]] = -math.asin(max(-1.0, min(1.0, d[2])))
+    q[iq["knee_acl_femur"]] = th_a
+    q[iq["knee_acl_tibia"]] = phi - th_a
+    q[iq["knee_pcl_femur"]] = th_p
+    q[iq["patella_hinge"]] = th
+    q[iq["ligament_swing1"]] = sw1
+    q[iq["ligament_swing2"]] = sw2
 
 
 def _residual_and_jacobian(model: LimbModel, data: LimbData, q: np.ndarray, *, jacobian: bool):

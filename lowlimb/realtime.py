@@ -17,7 +17,7 @@ from .kinematics import frame_offsets
 from .landmarks import LANDMARKS
 from .urdf import ligament_frame_rotation
 
-__all__ = ["FastChain"]
+__all__ = ["FastChain", "KneeClosure", "knee_solve_fast"]
 
 _IDX = {n: i for i, n in enumerate(LANDMARKS)}
 
@@ -117,6 +117,96 @@ def _quat(R):
     return ((R[0][2] + R[2][0]) / s, (R[1][2] + R[2][1]) / s, 0.25 * s, (R[1][0] - R[0][1]) / s)
 
 
+class KneeClosure:
+    """The knee loops closed analytically for a flexion φ, in Python floats: the four-bar
+    by circle intersection (the branch through p(0) = 0), the patella by the ligament-length
+    circle (the branch of the reference pose), the ligament swing angles by pointing the
+    ligament rod at the patellar apex."""
+
+    def __init__(self, subject, lig_rot: np.ndarray, patella_branch: int):
+        knee = subject.knee
+        self.K = _t(knee.femur_M_plane.rotation)
+        self.Kp = _v(knee.femur_M_plane.translation_m)
+        self.ref_R = _t(knee.plane_M_tibia_ref.rotation)
+        self.ref_p = _v(knee.plane_M_tibia_ref.translation_m)
+        four = knee.fourbar
+        self.af = _v(four.acl_femur_m)
+        self.pf = _v(four.pcl_femur_m)
+        self.at = _v(four.acl_tibia_m)
+        self.pt = _v(four.pcl_tibia_m)
+        self.la2 = (self.at[0] - self.af[0]) ** 2 + (self.at[1] - self.af[1]) ** 2
+        self.lp2 = (self.pt[0] - self.pf[0]) ** 2 + (self.pt[1] - self.pf[1]) ** 2
+        self.ua0 = (self.at[0] - self.af[0], self.at[1] - self.af[1])
+        self.up0 = (self.pt[0] - self.pf[0], self.pt[1] - self.pf[1])
+        self.branch = 1.0
+        p_plus = self.coupler(0.0)
+        self.branch = 1.0 if p_plus is not None and math.hypot(*p_plus) < 1e-9 else -1.0
+        self.pf_pt = _v(knee.patella_point_femur_m)
+        u = _v(knee.patella_axis_femur)
+        apex0 = _v(knee.femur_M_patella_ref.act(knee.ligament_patella_m))
+        r = _sub(apex0, self.pf_pt)
+        rp = _scale(u, _dot(r, u))
+        self.r_perp = _sub(r, rp)
+        self.w = _cross(u, self.r_perp)
+        self.c_par = (self.pf_pt[0] + rp[0], self.pf_pt[1] + rp[1], self.pf_pt[2] + rp[2])
+        self.rr = _dot(self.r_perp, self.r_perp)
+        self.L2 = knee.ligament_length_m ** 2
+        self.lig_t = _v(knee.ligament_tibia_m)
+        self.pat_branch = float(patella_branch)
+        self.lig_R = _t(lig_rot)
+
+    def coupler(self, phi):
+        """Coupler origin p(φ) in K (2-tuple), or None where the four-bar cannot assemble."""
+        c, s = math.cos(phi), math.sin(phi)
+        at, pt, af, pf = self.at, self.pt, self.af, self.pf
+        c1 = (af[0] - (c * at[0] - s * at[1]), af[1] - (s * at[0] + c * at[1]))
+        c2 = (pf[0] - (c * pt[0] - s * pt[1]), pf[1] - (s * pt[0] + c * pt[1]))
+        d = (c2[0] - c1[0], c2[1] - c1[1])
+        D2 = d[0] * d[0] + d[1] * d[1]
+        D = math.sqrt(D2)
+        a = (self.la2 - self.lp2 + D2) / (2 * D)
+        h2 = self.la2 - a * a
+        if h2 < 0:
+            return None
+        h = math.sqrt(h2) * self.branch
+        return (c1[0] + (a * d[0] - h * d[1]) / D, c1[1] + (a * d[1] + h * d[0]) / D)
+
+    def solve(self, phi):
+        """(θ_ACL, θ_PCL, θ_patella, swing1, swing2) in rad, or None (cannot assemble)."""
+        p = self.coupler(phi)
+        if p is None:
+            return None
+        c, s_ = math.cos(phi), math.sin(phi)
+        at, pt = self.at, self.pt
+        ua = (p[0] + c * at[0] - s_ * at[1] - self.af[0], p[1] + s_ * at[0] + c * at[1] - self.af[1])
+        up = (p[0] + c * pt[0] - s_ * pt[1] - self.pf[0], p[1] + s_ * pt[0] + c * pt[1] - self.pf[1])
+        th_a = math.atan2(self.ua0[0] * ua[1] - self.ua0[1] * ua[0], self.ua0[0] * ua[0] + self.ua0[1] * ua[1])
+        th_p = math.atan2(self.up0[0] * up[1] - self.up0[1] * up[0], self.up0[0] * up[0] + self.up0[1] * up[1])
+        Rz = ((c, -s_, 0.0), (s_, c, 0.0), (0.0, 0.0, 1.0))
+        pk = _mv(Rz, self.ref_p)
+        pk = (pk[0] + p[0], pk[1] + p[1], pk[2])
+        R_ft = _mm(self.K, _mm(Rz, self.ref_R))
+        p_ft = _mv(self.K, pk)
+        p_ft = (p_ft[0] + self.Kp[0], p_ft[1] + self.Kp[1], p_ft[2] + self.Kp[2])
+        tt = _mv(R_ft, self.lig_t)
+        tt = (tt[0] + p_ft[0], tt[1] + p_ft[1], tt[2] + p_ft[2])
+        d = _sub(self.c_par, tt)
+        A = 2.0 * _dot(d, self.r_perp)
+        B = 2.0 * _dot(d, self.w)
+        C = self.L2 - _dot(d, d) - self.rr
+        rho = math.hypot(A, B)
+        if rho < 1e-15 or abs(C) > rho:
+            return None
+        th = math.atan2(B, A) + self.pat_branch * math.acos(C / rho)
+        th = math.atan2(math.sin(th), math.cos(th))
+        ct, st = math.cos(th), math.sin(th)
+        apex = (self.c_par[0] + ct * self.r_perp[0] + st * self.w[0], self.c_par[1] + ct * self.r_perp[1] + st * self.w[1],
+                self.c_par[2] + ct * self.r_perp[2] + st * self.w[2])
+        dt = _sub(_mtv(R_ft, _sub(apex, p_ft)), self.lig_t)
+        dl = _unit(_mtv(self.lig_R, dt))
+        return th_a, th_p, th, math.atan2(dl[1], dl[0]), -math.asin(max(-1.0, min(1.0, dl[2])))
+
+
 class FastChain:
     """Landmarks → (y, pelvis pose, q) for one frame, in Python floats.
 
@@ -135,67 +225,21 @@ class FastChain:
                        for k, v in off.items()}
         knee = subj.knee
         self.K = _t(knee.femur_M_plane.rotation)
-        self.Kp = _v(knee.femur_M_plane.translation_m)
-        self.ref_R = _t(knee.plane_M_tibia_ref.rotation)
-        self.ref_p = _v(knee.plane_M_tibia_ref.translation_m)
         self._refT = _t(knee.plane_M_tibia_ref.rotation.T)
-        self.KtR_ref = None
         F0 = subj.ankle.tibia_M_foot_ref.rotation
         self.F0 = _t(F0)
         self.a_loc = _v(F0.T @ subj.ankle.axis_tibia)
-        four = knee.fourbar
-        self.af = _v(four.acl_femur_m)
-        self.pf = _v(four.pcl_femur_m)
-        self.at = _v(four.acl_tibia_m)
-        self.pt = _v(four.pcl_tibia_m)
-        self.la2 = (self.at[0] - self.af[0]) ** 2 + (self.at[1] - self.af[1]) ** 2
-        self.lp2 = (self.pt[0] - self.pf[0]) ** 2 + (self.pt[1] - self.pf[1]) ** 2
-        self.ua0 = (self.at[0] - self.af[0], self.at[1] - self.af[1])
-        self.up0 = (self.pt[0] - self.pf[0], self.pt[1] - self.pf[1])
-        # branch of the circle intersection: the one giving p(0) = 0
-        self.branch = 1.0
-        p_plus = self._coupler(0.0)
-        self.branch = 1.0 if math.hypot(*p_plus) < 1e-9 else -1.0
-        # patella
-        self.pf_pt = _v(knee.patella_point_femur_m)
-        u = _v(knee.patella_axis_femur)
-        self.pu = u
-        apex0 = _v(knee.femur_M_patella_ref.act(knee.ligament_patella_m))
-        r = _sub(apex0, self.pf_pt)
-        rp = _scale(u, _dot(r, u))
-        self.r_perp = _sub(r, rp)
-        self.w = _cross(u, self.r_perp)
-        self.c_par = (self.pf_pt[0] + rp[0], self.pf_pt[1] + rp[1], self.pf_pt[2] + rp[2])
-        self.rr = _dot(self.r_perp, self.r_perp)
-        self.L2 = knee.ligament_length_m ** 2
-        self.lig_t = _v(knee.ligament_tibia_m)
-        self.pat_branch = float(model.patella_branch)
-        self.lig_R = _t(ligament_frame_rotation(subj))
+        self.closure = model.knee_closure
+        # for knee_solve_fast
+        self.af, self.pf, self.at, self.pt = self.closure.af, self.closure.pf, self.closure.at, self.closure.pt
         iq = model.iq
         self.iq = {k: int(v) for k, v in iq.items()}
         self.q = np.array(model.pin_model.referenceConfigurations["neutral"] if False else np.zeros(model.nq))
         if model.floating:
             self.q[6] = 1.0
-        # sanity: agree with the vectorised four-bar
-        R, p = fbk.coupler_pose(four, 0.7)
-        pp = self._coupler(0.7)
-        if abs(pp[0] - p[0]) + abs(pp[1] - p[1]) > 1e-9:  # pragma: no cover - internal consistency
-            raise RuntimeError("fast four-bar branch disagrees with lowlimb.fourbar")
 
     def _coupler(self, phi):
-        c, s = math.cos(phi), math.sin(phi)
-        at, pt, af, pf = self.at, self.pt, self.af, self.pf
-        c1 = (af[0] - (c * at[0] - s * at[1]), af[1] - (s * at[0] + c * at[1]))
-        c2 = (pf[0] - (c * pt[0] - s * pt[1]), pf[1] - (s * pt[0] + c * pt[1]))
-        d = (c2[0] - c1[0], c2[1] - c1[1])
-        D2 = d[0] * d[0] + d[1] * d[1]
-        D = math.sqrt(D2)
-        a = (self.la2 - self.lp2 + D2) / (2 * D)
-        h2 = self.la2 - a * a
-        if h2 < 0:
-            return None
-        h = math.sqrt(h2) * self.branch
-        return (c1[0] + (a * d[0] - h * d[1]) / D, c1[1] + (a * d[1] + h * d[0]) / D)
+        return self.closure.coupler(phi)
 
     def solve(self, L):
         """``L``: 16 landmark triples (lists) in LANDMARKS order.  Returns (y, q) or None."""
@@ -252,50 +296,18 @@ class FastChain:
         return y, q
 
     def _closure(self, phi):
-        p = self._coupler(phi)
-        if p is None:
+        sol = self.closure.solve(phi)
+        if sol is None:
             return None
-        c, s_ = math.cos(phi), math.sin(phi)
-        at, pt = self.at, self.pt
-        ua = (p[0] + c * at[0] - s_ * at[1] - self.af[0], p[1] + s_ * at[0] + c * at[1] - self.af[1])
-        up = (p[0] + c * pt[0] - s_ * pt[1] - self.pf[0], p[1] + s_ * pt[0] + c * pt[1] - self.pf[1])
-        th_a = math.atan2(self.ua0[0] * ua[1] - self.ua0[1] * ua[0], self.ua0[0] * ua[0] + self.ua0[1] * ua[1])
-        th_p = math.atan2(self.up0[0] * up[1] - self.up0[1] * up[0], self.up0[0] * up[0] + self.up0[1] * up[1])
+        th_a, th_p, th, sw1, sw2 = sol
         q = self.q
         iq = self.iq
         q[iq["knee_acl_femur"]] = th_a
         q[iq["knee_acl_tibia"]] = phi - th_a
         q[iq["knee_pcl_femur"]] = th_p
-        # tibia in the femur: K (Rz(φ) ref, Rz(φ) ref_p + p) 
-        K, Kp = self.K, self.Kp
-        Rz = ((c, -s_, 0.0), (s_, c, 0.0), (0.0, 0.0, 1.0))
-        Rk = _mm(Rz, self.ref_R)
-        pk = _mv(Rz, self.ref_p)
-        pk = (pk[0] + p[0], pk[1] + p[1], pk[2])
-        R_ft = _mm(K, Rk)
-        p_ft = _mv(K, pk)
-        p_ft = (p_ft[0] + Kp[0], p_ft[1] + Kp[1], p_ft[2] + Kp[2])
-        tt = _mv(R_ft, self.lig_t)
-        tt = (tt[0] + p_ft[0], tt[1] + p_ft[1], tt[2] + p_ft[2])
-        # patella angle: |c_par + cos θ r⊥ + sin θ w − tt|² = L²
-        d = _sub(self.c_par, tt)
-        A = 2.0 * _dot(d, self.r_perp)
-        B = 2.0 * _dot(d, self.w)
-        C = self.L2 - _dot(d, d) - self.rr
-        rho = math.hypot(A, B)
-        if rho < 1e-15 or abs(C) > rho:
-            return None
-        th = math.atan2(B, A) + self.pat_branch * math.acos(C / rho)
-        th = math.atan2(math.sin(th), math.cos(th))
         q[iq["patella_hinge"]] = th
-        ct, st = math.cos(th), math.sin(th)
-        apex = (self.c_par[0] + ct * self.r_perp[0] + st * self.w[0], self.c_par[1] + ct * self.r_perp[1] + st * self.w[1],
-                self.c_par[2] + ct * self.r_perp[2] + st * self.w[2])
-        dt = _mtv(R_ft, _sub(apex, p_ft))
-        dt = _sub(dt, self.lig_t)
-        dl = _unit(_mtv(self.lig_R, dt))
-        q[iq["ligament_swing1"]] = math.atan2(dl[1], dl[0])
-        q[iq["ligament_swing2"]] = -math.asin(max(-1.0, min(1.0, dl[2])))
+        q[iq["ligament_swing1"]] = sw1
+        q[iq["ligament_swing2"]] = sw2
         return q
 
 

@@ -1622,6 +1622,7 @@ def render_thumbnail(model, path_png, *, q=None, size=(640, 480), muscle_set="pa
     with Viewer(model, muscle_set=muscle_set, serve=False) as v:
         if q is not None or forces_n is not None:
             v.show(v._neutral_q() if q is None else q, forces_n=forces_n)
+        v._send([v._c_property("/Grid", "visible", False)])  # SwiftShader draws meshcat's grid lines poorly
         html = v.static_html(controls=False)
     out = Path(path_png).resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -1788,9 +1789,9 @@ def _serve_meshcat(argv: list[str]) -> int:
 
     class Bridge(zs.ZMQWebSocketBridge):
         def make_app(self):
-            return LoopbackApp([
-                (r"/static/(.*)", zs.StaticFileHandlerNoCache, {"path": zs.VIEWER_ROOT, "default_filename": zs.VIEWER_HTML}),
+            return LoopbackApp([  # first match wins: our index before meshcat's files
                 (r"/static/(?:index\.html)?", Index),
+                (r"/static/(.*)", zs.StaticFileHandlerNoCache, {"path": zs.VIEWER_ROOT, "default_filename": zs.VIEWER_HTML}),
                 (r"/favicon.ico", NoFavicon),
                 (r"/", zs.WebSocketHandler, {"bridge": self}),
             ])

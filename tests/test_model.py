@@ -540,7 +540,7 @@ def test_closure_outside_the_four_bar_range_raises(short_range_model):
     data = lm.create_data(short_range_model)
     q = _closed(short_range_model, data, [0.0, 0.0, 0.0, 30.0 * DEG, 0.0])
     assert np.max(np.abs(lm.constraint_residual(short_range_model, data, q))) <= RESIDUAL_TOL_M
-    with pytest.raises(ModelError, match=r"four-bar cannot assemble at phi = 1\.91986 rad \(110 deg\)"):
+    with pytest.raises(ModelError, match=r"knee cannot assemble at 110\.00° of flexion .*restrict the flexion range"):
         lm.closure_q(short_range_model, data, np.array([0.0, 0.0, 0.0, 110.0 * DEG, 0.0]))
     with pytest.raises(ModelError, match=r"cannot assemble at phi .*restrict the flexion range"):
         fbm.coupler_pose(SHORT_RANGE_FOURBAR, 110.0 * DEG)

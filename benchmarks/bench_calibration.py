@@ -1,0 +1,57 @@
+"""Full calibration time of one subject (issue: calibration).
+
+Simulated static, hip and knee trials of a virtual subject (1 mm noise), then
+calibration.calibrate + muscle paths + tables at the default resolution + bundle writing.
+
+Run: python benchmarks/bench_calibration.py [--coarse]
+"""
+
+from __future__ import annotations
+
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+from _timing import print_table
+from calibration.bundle import write_bundle
+from calibration.calibrate import calibrate
+from lowlimb import model as M
+from lowlimb import muscles as MU
+from lowlimb import simulate as SIM
+from lowlimb import tables as T
+
+
+def main() -> None:
+    truth = SIM.virtual_subject(seed=1)
+    m = M.model_from_subject(truth, floating=True)
+    trials = SIM.calibration_trials(m, noise_m=0.001, seed=3)
+    rows = []
+    t0 = time.perf_counter()
+    cal = calibrate(trials["static"], trials["hip"], trials["knee"], mass_kg=78, thigh_markers=["THIGH1", "THIGH2", "THIGH3"])
+    t_cal = time.perf_counter() - t0
+    rows.append(("HJC + four-bar synthesis + scaling", t_cal))
+    t0 = time.perf_counter()
+    model = M.model_from_subject(cal.subject, floating=True)
+    ms = MU.build_muscles(cal.subject, "paper18")
+    rows.append(("model + muscle paths", time.perf_counter() - t0))
+    ws = T.Workspace.default()
+    if "--coarse" in sys.argv:
+        ws = T.Workspace.from_degrees(hip_flexion=(-10, 120, 10), hip_adduction=(-10, 10, 10), hip_rotation=(-10, 10, 10),
+                                      knee_flexion=(0, 120, 5), ankle_flexion=(-30, 40, 10))
+    t0 = time.perf_counter()
+    tb = T.build_tables(model, ms, ws)
+    rows.append((f"tables ({tb.n_values} values)", time.perf_counter() - t0))
+    with tempfile.TemporaryDirectory() as d:
+        t0 = time.perf_counter()
+        write_bundle(f"{d}/bundle", cal.subject, ms, tb, cal.report)
+        rows.append(("bundle writing (hashes, atomic rename)", time.perf_counter() - t0))
+    rows.append(("total", sum(r[1] for r in rows)))
+    print_table("calibration time, one subject (s)", rows, ("stage", "seconds"))
+    err = np.linalg.norm(cal.subject.hjc_in_pelvis_m - truth.hjc_in_pelvis_m)
+    print(f"HJC error {err * 1e3:.2f} mm at 1 mm marker noise; four-bar fit RMS {cal.report['fourbar']['fit_rms_m'] * 1e3:.2f} mm")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,56 @@
+"""Moment arms, force distribution (closed form vs QP) and table build time (issue: muscles).
+
+Run: python benchmarks/bench_muscles.py [--full-tables]
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+
+import numpy as np
+
+from _timing import print_table, time_call
+from lowlimb import distribution as D
+from lowlimb import model as M
+from lowlimb import muscles as MU
+from lowlimb import tables as T
+
+
+def main() -> None:
+    m = M.load_model("generic", floating=True)
+    d = M.create_data(m)
+    ms = MU.build_muscles(m.subject, "paper18")
+    y = np.radians([30.0, 0.0, 0.0, 60.0, 10.0])
+    q = M.closure_q(m, d, y).copy()
+    C = MU.moment_arms(m, ms, d, q)
+    ck = C[:, m.knee_index]
+    A = ms.areas_m2
+    rows = []
+    r_ma = time_call(lambda: MU.moment_arms(m, ms, d, q), n=500, warmup=50)
+    rows.append(("moment arms, 18 muscles × 11 coordinates", r_ma["median_us"], r_ma["p99_us"]))
+    r_len = time_call(lambda: MU.muscle_lengths(m, ms, d, q), n=500, warmup=50)
+    rows.append(("path lengths, 18 muscles", r_len["median_us"], r_len["p99_us"]))
+    r_cf = time_call(lambda: D.distribute(ck, A, -40.0), n=5000)
+    rows.append(("distribution, closed form (eq. 10, F ≥ 0)", r_cf["median_us"], r_cf["p99_us"]))
+    r_qp = time_call(lambda: D.distribute_qp(ck, A, -40.0), n=300, warmup=20)
+    rows.append(("distribution, SLSQP QP (same problem)", r_qp["median_us"], r_qp["p99_us"]))
+    print_table("muscles, cost per call (µs)", rows, ("operation", "median_us", "p99_us"))
+    print(f"QP / closed form cost ratio: {r_qp['median_us'] / r_cf['median_us']:.0f}×")
+
+    ws = T.Workspace.default() if "--full-tables" in sys.argv else T.Workspace.from_degrees(
+        hip_flexion=(-10, 120, 10), hip_adduction=(-10, 10, 10), hip_rotation=(-10, 10, 10),
+        knee_flexion=(0, 120, 2.5), ankle_flexion=(-30, 40, 5))
+    t0 = time.perf_counter()
+    tb = T.build_tables(m, ms, ws)
+    el = time.perf_counter() - t0
+    size = sum(g.values.nbytes for g in tb.groups) + tb.ligament.values.nbytes
+    rows = [(", ".join(g.coords), "×".join(str(x) for x in g.shape), len(g.muscles)) for g in tb.groups]
+    print_table("tables: groups (a muscle's knee coefficient depends only on the coordinates it spans)", rows,
+                ("coordinates", "grid", "muscles"))
+    label = "default" if "--full-tables" in sys.argv else "hip add/rot ±10° step 10 (pass --full-tables for the default)"
+    print(f"table build ({label}): {el:.1f} s, {tb.n_values} values, {size / 1e6:.2f} MB")
+
+
+if __name__ == "__main__":
+    main()
