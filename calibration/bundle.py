@@ -25,13 +25,16 @@ from lowlimb.urdf import write_subject_model
 __all__ = ["write_bundle"]
 
 
-def write_bundle(out_dir, subject, muscle_set, tables, report: dict, *, inputs: dict | None = None) -> Path:
+def write_bundle(out_dir, subject, muscle_set, tables, report: dict, *, inputs: dict | None = None,
+                 clusters=None) -> Path:
     """Write the bundle folder ``out_dir`` (replacing an existing one atomically).
 
     Parameters
     ----------
     inputs : dict, optional
         Trial role → file path; their SHA-256 are recorded in the manifest.
+    clusters : lowlimb.clusters.ClusterSet, optional
+        The CAST calibration of the technical clusters (``clusters.json``).
     """
     out = Path(out_dir).resolve()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -41,6 +44,9 @@ def write_bundle(out_dir, subject, muscle_set, tables, report: dict, *, inputs: 
         write_subject_model(subject, tmp, name="subject")
         (tmp / "muscles.json").write_text(json.dumps(muscle_set.to_json_dict(), indent=1, sort_keys=True) + "\n", encoding="utf-8")
         save_tables(tables, tmp / "tables.npz")
+        if clusters is not None:
+            (tmp / "clusters.json").write_text(json.dumps(clusters.to_json_dict(), indent=1, sort_keys=True) + "\n",
+                                               encoding="utf-8")
         files = {p.name: sha256_file(p) for p in sorted(tmp.iterdir()) if p.is_file()}
         manifest = {
             "format": MANIFEST_FORMAT,

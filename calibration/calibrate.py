@@ -37,10 +37,12 @@ MIN_FRAMES_KNEE = 20
 
 @dataclass(frozen=True)
 class Calibration:
-    """A calibrated subject and its report (JSON types, SI units)."""
+    """A calibrated subject, its report (JSON types, SI units) and, when the trials carry
+    technical clusters, their CAST calibration (for reconstructing movement trials)."""
 
     subject: Subject
     report: dict = field(default_factory=dict)
+    clusters: object = None
 
 
 def _need(trial, names, what: str) -> np.ndarray:
@@ -85,7 +87,8 @@ def _pelvis_frames(trial, side_sign: float):
 def functional_hjc(hip, side: str, *, thigh_markers=None, min_range_deg: float = 20.0):
     """Halvorsen and plain estimates of the HJC in the pelvis frame from a hip trial."""
     s = 1.0 if side == "right" else -1.0
-    names = ["FE_lat", "FE_med"] + [n for n in (thigh_markers or []) if n in hip.landmark_names]
+    names = [n for n in ("FE_lat", "FE_med") if n in hip.landmark_names and np.isfinite(hip.landmark(n)).all()]
+    names += [n for n in (thigh_markers or []) if n in hip.landmark_names]
     if thigh_markers:
         absent = [n for n in thigh_markers if n not in hip.landmark_names]
         if absent:
@@ -148,6 +151,7 @@ def calibrate(
     side: str = "right",
     name: str = "subject",
     thigh_markers=None,
+    clusters: dict | None = None,
     synthesis_seed: int = 0,
 ) -> Calibration:
     """Calibrate a subject from its static, hip and knee trials (Trial objects).
@@ -167,6 +171,20 @@ def calibrate(
                 raise InputError(f"the {what} trial is of the {tside} leg but --side is {side}; calibrate each leg with its own trials")
     lm = static_landmarks(static)
     report: dict = {"side": side_l}
+    cset = None
+    if clusters:
+        from lowlimb.clusters import calibrate_clusters, reconstruct_trial
+
+        cset = calibrate_clusters(static, clusters)
+        report["clusters"] = {seg: list(cal.cluster_names) for seg, cal in cset.segments.items()}
+        if thigh_markers is None and "femur" in clusters:
+            thigh_markers = list(clusters["femur"])
+        if hip is not None and not all(n in hip.landmark_names for n in SEGMENT_LANDMARKS["pelvis"]):
+            hip = reconstruct_trial(hip, cset)[0]
+        if knee is not None:
+            knee, rep = reconstruct_trial(knee, cset)
+            report["knee_trial_cluster_residual_rms_m"] = {
+                seg: float(np.sqrt(np.nanmean(r**2))) for seg, r in rep.residual_rms_m.items()}
     # --- HJC ---------------------------------------------------------------------------
     if hip is not None:
         est, plain, used = functional_hjc(hip, side_l, thigh_markers=thigh_markers)
@@ -208,7 +226,7 @@ def calibrate(
         subj = pre
         report["fourbar_method"] = "generic four-bar scaled to the subject (no knee trial)"
     report.update(calibration_report(subj))
-    return Calibration(subj, report)
+    return Calibration(subj, report, cset)
 
 
 def calibration_report(subj: Subject) -> dict:

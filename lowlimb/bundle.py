@@ -36,6 +36,17 @@ class SubjectHandle:
     tables: CoefficientTables | None
     manifest: dict = field(default_factory=dict)
     path: Path | None = None
+    clusters: object = None
+
+    def prepare_trial(self, trial):
+        """The trial with every canonical landmark: anatomical landmarks the trial lacks are
+        reconstructed from the bundle's technical clusters (CAST)."""
+        from .clusters import reconstruct_trial
+        from .landmarks import LANDMARKS
+
+        if all(n in trial.landmark_names for n in LANDMARKS) or self.clusters is None:
+            return trial
+        return reconstruct_trial(trial, self.clusters)[0]
 
     @property
     def name(self) -> str:
@@ -124,7 +135,16 @@ def load_subject(source: str | Path = "generic", *, floating: bool = True, muscl
     tables = load_tables(tpath, model=model, muscle_set=ms) if tpath.exists() else None
     if need_tables and tables is None:
         raise BundleError(f"{folder} has no tables.npz; build them with `lowlimb tables {folder}`")
-    return SubjectHandle(model, ms, tables, manifest, folder)
+    cpath = folder / "clusters.json"
+    clusters = None
+    if cpath.exists():
+        from .clusters import ClusterSet
+
+        try:
+            clusters = ClusterSet.from_json_dict(json.loads(cpath.read_text(encoding="utf-8")), source=str(cpath))
+        except json.JSONDecodeError as e:
+            raise BundleError(f"{cpath}: not valid JSON ({e})") from e
+    return SubjectHandle(model, ms, tables, manifest, folder, clusters)
 
 
 def generic_tables(model: LimbModel, muscle_set: MuscleSet, *, progress: bool = True) -> CoefficientTables:

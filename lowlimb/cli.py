@@ -163,6 +163,7 @@ def cmd_estimate(args) -> int:
 
     h = _subject(args, floating=True, need_tables=(args.model == "sgm"))
     tr = read_trial(args.trial, forces=args.forces, marker_map=args.marker_map, side=h.model.subject.side)
+    tr = h.prepare_trial(tr)
     t0 = time.perf_counter()
     if args.model == "sgm":
         est = Estimator(h.model, h.muscle_set, h.tables)
@@ -273,9 +274,13 @@ def cmd_calibrate(args) -> int:
         thigh = list(mm.clusters.get("femur", ())) or None
     elif hip is not None:
         thigh = [n for n in hip.landmark_names if "THI" in n.upper()] or None
+    clusters = None
+    if args.marker_map:
+        mm = load_marker_map(args.marker_map, args.side)
+        clusters = {k: list(v) for k, v in mm.clusters.items()} or None
     t0 = time.perf_counter()
     cal = calibrate(static, hip, knee, mass_kg=args.mass_kg, height_m=args.height_m, sex=args.sex, side=args.side,
-                    name=args.name, thigh_markers=thigh)
+                    name=args.name, thigh_markers=thigh, clusters=clusters)
     t_cal = time.perf_counter() - t0
     subj = cal.subject
     model = model_from_subject(subj, floating=True)
@@ -290,7 +295,7 @@ def cmd_calibrate(args) -> int:
                                     knee_flexion=(0, 120, 5), ankle_flexion=(-30, 40, 10))
     tables = build_tables(model, ms, ws, progress=not args.quiet)
     inputs = {k: v for k, v in (("static", args.static), ("hip", args.hip), ("knee", args.knee)) if v}
-    out = write_bundle(args.out, subj, ms, tables, cal.report, inputs=inputs)
+    out = write_bundle(args.out, subj, ms, tables, cal.report, inputs=inputs, clusters=cal.clusters)
     r = cal.report
     print(f"calibrated {subj.name} ({subj.side}, {subj.mass_kg:g} kg) in {t_cal:.2f} s; bundle → {out}")
     print(f"  HJC in pelvis (m): {np.round(r['hjc_in_pelvis_m'], 4).tolist()}  [{r['hjc']['method']}]")
@@ -304,7 +309,16 @@ def cmd_calibrate(args) -> int:
     print("  scale factors (diag): " + ", ".join(f"{k} {np.round(v, 3).tolist()}" for k, v in r["scale_factors"].items()))
     print("  masses (kg): " + ", ".join(f"{k} {v:.3f}" for k, v in r["masses_kg"].items()))
     print(f"  tables: {tables.n_values} values in {tables.build_seconds:.1f} s")
+    for line in _provenance_lines(r):
+        print("  " + line)
     return 0
+
+
+def _provenance_lines(r: dict) -> list[str]:
+    """Which parts of the calibration are functional and which regression or generic."""
+    hjc = r["hjc"]["method"]
+    return [f"hip joint centre: {'functional' if hjc.startswith('functional') else 'regression'} — {hjc}",
+            f"four-bar: {r['fourbar_method']}"]
 
 
 def cmd_simulate(args) -> int:

@@ -201,7 +201,7 @@ class Estimator:
         self._chain = FastChain(model)
         ref = subj.knee.plane_M_tibia_ref
         self._refR, self._refp = ref.rotation, ref.translation_m
-        self._tib_com_c = ref.act(subj.segments["tibia"].com_m)
+        self._tib_com_c = ref.act(subj.segments["tibia"].com_m).tolist()
         self._mt = subj.segments["tibia"].mass_kg
         self._mf = subj.segments["foot"].mass_kg
         ank = subj.ankle
@@ -212,6 +212,11 @@ class Estimator:
         self._com_f = subj.segments["foot"].com_m
         self._com_rel = self._F0R @ (self._com_f - self._ajc_in_foot)
         self._ank_axis = ank.axis_tibia / np.linalg.norm(ank.axis_tibia)
+        self._com_rel_t = self._com_rel.tolist()
+        self._ank_axis_t = self._ank_axis.tolist()
+        self._ajc_t = self._ajc.tolist()
+        self._refR_t = self._refR.tolist()
+        self._refp_t = self._refp.tolist()
         ey = ref.rotation[:, 1]
         self._normal = tuple(float(x) for x in (-ey[:2] / np.linalg.norm(ey[:2])))
         kv = model.knee_v
@@ -279,35 +284,41 @@ class Estimator:
         if ss <= 0.0:
             return _nan_estimate(time_s, "no_muscle_for_moment", n, yv)
         F = self.areas * Bs * (tau / ss)  # eq. 10 with the active set (eq. 9, F ≥ 0)
-        # knee free-body diagram (tibia + foot), coupler frame
-        t_pl = -float(F @ feat[:, 7]) / lig[6]
-        force = F @ feat[:, 1:4] + t_pl * lig[:3]
-        moment = F @ feat[:, 4:7] + t_pl * lig[3:6]
+        # knee free-body diagram (tibia + foot) in the coupler frame: one product gives the
+        # muscles' resultant force, moment and patellar-hinge moment
+        G = (F @ feat).tolist()
+        lg = lig.tolist()
+        t_pl = -G[7] / lg[6]
         Rt = world_R_c.T
-        fe = Rt @ f
-        r_pt = Rt @ (pt - world_o_c)
-        force += fe
-        moment += Rt @ mo + _cross3(r_pt, fe)
-        g_c = Rt @ GRAVITY
+        fe = (Rt @ f).tolist()
+        r_pt = (Rt @ (pt - world_o_c)).tolist()
+        me = (Rt @ mo).tolist()
+        g_c = (Rt @ GRAVITY).tolist()
         c_foot = self._foot_com_c(y[4])
-        Wt = self._mt * g_c
-        Wf = self._mf * g_c
-        force += Wt + Wf
-        moment += _cross3(self._tib_com_c, Wt) + _cross3(c_foot, Wf)
+        ct = self._tib_com_c
+        mt, mf = self._mt, self._mf
+        force = [G[1 + i] + t_pl * lg[i] + fe[i] + (mt + mf) * g_c[i] for i in range(3)]
+        Wt = [mt * g for g in g_c]
+        Wf = [mf * g for g in g_c]
+        cx = _cross_t
+        m1, m2, m3 = cx(r_pt, fe), cx(ct, Wt), cx(c_foot, Wf)
+        moment = [G[4 + i] + t_pl * lg[3 + i] + me[i] + m1[i] + m2[i] + m3[i] for i in range(3)]
         p = self._chain._coupler(y[3])
         acl, pcl, contact, m_icr, ok = knee_solve_fast(self._chain, y[3], p, force, moment, self._normal)
         return Estimate(time_s, "ok" if ok else "no_tension_only_solution", yv, float(tau), F, acl, pcl, contact, t_pl,
-                        -force, m_icr)
+                        -np.array(force), m_icr)
 
     def _foot_com_c(self, theta):
         """Foot CoM in the tibia coupler frame at ankle angle θ (rad): the CoM relative to
         the ankle centre, turned about the ankle axis (Rodrigues), then into the coupler frame."""
-        v = self._com_rel  # foot CoM − AJC, in the reference foot orientation, tibia frame
-        a = self._ank_axis
+        v = self._com_rel_t  # foot CoM − AJC, reference foot orientation, tibia frame
+        a = self._ank_axis_t
         c, s = math.cos(theta), math.sin(theta)
-        axv = _cross3(a, v)
-        rot = v * c + axv * s + a * (float(a @ v) * (1.0 - c))
-        return self._refR @ (self._ajc + rot) + self._refp
+        axv = _cross_t(a, v)
+        av = (a[0] * v[0] + a[1] * v[1] + a[2] * v[2]) * (1.0 - c)
+        r = [self._ajc_t[i] + v[i] * c + axv[i] * s + a[i] * av for i in range(3)]
+        R, o = self._refR_t, self._refp_t
+        return [R[i][0] * r[0] + R[i][1] * r[1] + R[i][2] * r[2] + o[i] for i in range(3)]
 
     def _tau_knee(self, q, f, mo, pt):
         """τ_Mus on the knee = −(τ_G + τ_Ext) from Pinocchio: ``computeGeneralizedGravity``,
@@ -475,6 +486,10 @@ class Estimator:
             resultant_n=out["res"], moment_residual_nm=out["mres"], muscle_names=self.muscle_set.names, model="sgm",
             tau_inertia_nm=np.zeros(nf),
         )
+
+
+def _cross_t(a, b):
+    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
 
 
 def _cross3(a, b):

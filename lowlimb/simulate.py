@@ -52,6 +52,7 @@ class SimulatedTrial:
     base_q: np.ndarray
     tau_knee_nm: np.ndarray
     tau_inertia_nm: np.ndarray
+    q: np.ndarray = None
 
 
 def landmarks_at(model, data, q: np.ndarray) -> np.ndarray:
@@ -189,7 +190,7 @@ def squat(
         point_m=point, metadata={"kind": "squat", "load_kg": load_kg, "period_s": period_s, "cycles": cycles,
                                  "subject": subj.name, "side": subj.side},
     )
-    return SimulatedTrial(trial, Y, base_q, tau_k, tau_i)
+    return SimulatedTrial(trial, Y, base_q, tau_k, tau_i, qs)
 
 
 def robot_knee_exercise(
@@ -239,8 +240,10 @@ def robot_knee_exercise(
     tau_k = np.zeros(n)
     tau_i = np.zeros(n)
     kidx = model.knee_index
+    qs = np.zeros((n, model.nq))
     for i in range(n):
         q = closure_q(model, data, Y[i], base_q=base).copy()
+        qs[i] = q
         S = coupling(model, data, q).copy()
         ydot = np.concatenate([np.zeros(6), Yd[i]])
         yddot = np.concatenate([np.zeros(6), Ydd[i]])
@@ -276,7 +279,7 @@ def robot_knee_exercise(
                                  "subject": model.subject.name, "side": model.subject.side},
     )
     base_q = np.tile(base, (n, 1))
-    return SimulatedTrial(trial, Y, base_q, tau_k, tau_i)
+    return SimulatedTrial(trial, Y, base_q, tau_k, tau_i, qs)
 
 
 # --------------------------------------------------------------------------------------
@@ -398,14 +401,62 @@ def virtual_subject(*, seed: int = 0, side: str = "right", sex: str = "male", ma
             lm[k] = place[seg].act(sc[seg] @ v)
     hjc = sc["pelvis"] @ g.hjc_in_pelvis_m + rng.normal(0, 0.004, 3)
     base = make_subject(mass_kg, None, sex, side, name=f"virtual{seed}", landmarks_m=lm, hjc_in_pelvis_m=hjc)
-    # its own four-bar: generic attachments scaled and moved by a few mm
+    # its own four-bar: generic attachments scaled and moved by a few mm (redrawn until the
+    # linkage stays crossed over 0–120°; deterministic for a seed)
+    from .fourbar import assembles, is_crossed
+
     fb0 = base.knee.fourbar
-    four = FourBar(
-        acl_femur_m=fb0.acl_femur_m + rng.uniform(-0.002, 0.002, 2),
-        pcl_femur_m=fb0.pcl_femur_m + rng.uniform(-0.002, 0.002, 2),
-        acl_tibia_m=fb0.acl_tibia_m + rng.uniform(-0.002, 0.002, 2),
-        pcl_tibia_m=fb0.pcl_tibia_m + rng.uniform(-0.002, 0.002, 2),
-    )
+    phis = np.radians(np.arange(0.0, 120.5, 1.0))
+    from .errors import ModelError
+
+    four = fb0
+    for _ in range(200):
+        try:
+            cand = FourBar(
+                acl_femur_m=fb0.acl_femur_m + rng.uniform(-0.002, 0.002, 2),
+                pcl_femur_m=fb0.pcl_femur_m + rng.uniform(-0.002, 0.002, 2),
+                acl_tibia_m=fb0.acl_tibia_m + rng.uniform(-0.002, 0.002, 2),
+                pcl_tibia_m=fb0.pcl_tibia_m + rng.uniform(-0.002, 0.002, 2),
+            )
+        except ModelError:
+            continue
+        if np.all(assembles(cand, phis) & is_crossed(cand, phis)):
+            four = cand
+            break
     del generic_tibia_reference
     return make_subject(mass_kg, None, sex, side, name=f"virtual{seed}", landmarks_m=lm, hjc_in_pelvis_m=hjc,
                         fourbar=four, plane_M_tibia_ref=base.knee.plane_M_tibia_ref, fourbar_fit_rms_m=0.0)
+
+
+#: Landmarks a cluster-based lab palpates in the static trial only.
+STATIC_ONLY = ("FE_lat", "FE_med", "TE_lat", "TE_med", "TT", "FH", "MAL_lat", "MAL_med")
+
+
+def with_clusters(model, trial: Trial, qs: np.ndarray) -> Trial:
+    """The trial with the technical cluster markers (:data:`CLUSTER_MARKERS`) added."""
+    from dataclasses import replace
+
+    data = create_data(model)
+    names = tuple(CLUSTER_MARKERS)
+    extra = np.array([_markers_at(model, data, q, names)[len(LANDMARKS):] for q in qs])
+    return replace(trial, landmark_names=tuple(trial.landmark_names) + names,
+                   landmarks_m=np.concatenate([np.asarray(trial.landmarks_m), extra], axis=1))
+
+
+def drop_landmarks(trial: Trial, names=STATIC_ONLY) -> Trial:
+    """The trial without the named markers (as a lab's movement trial without its
+    static-only anatomical landmarks)."""
+    from dataclasses import replace
+
+    keep = [i for i, n in enumerate(trial.landmark_names) if n not in set(names)]
+    return replace(trial, landmark_names=tuple(trial.landmark_names[i] for i in keep),
+                   landmarks_m=np.asarray(trial.landmarks_m)[:, keep])
+
+
+def to_lab_names(trial: Trial, marker_map) -> Trial:
+    """Rename canonical landmarks to a marker map's lab names (the inverse of reading a
+    lab file with that map); markers the map does not name keep their names."""
+    from dataclasses import replace
+
+    inv = dict(marker_map.landmarks)
+    return replace(trial, landmark_names=tuple(inv.get(n, n) for n in trial.landmark_names))

@@ -133,7 +133,7 @@ _VIRIDIS = np.array(
     ]
 )
 
-_MUSCLE_RADIUS_M = 0.0035
+_MUSCLE_RADIUS_M = 0.004
 _LIG_RADIUS_M = 0.0025
 _LANDMARK_RADIUS_M = 0.006
 _ARROW_RADIUS_M = 0.004
@@ -566,8 +566,8 @@ def _check_port_free(port: int) -> None:
             s.bind(("127.0.0.1", port))
         except OSError as e:
             raise InputError(
-                f"port {port} on 127.0.0.1 is already in use ({e.strerror}); choose another with --port "
-                "or omit it to pick a free one"
+                f"port {port} on 127.0.0.1 is already in use ({e.strerror}); pass another port (CLI: --port) "
+                "or none to pick a free one"
             ) from e
 
 
@@ -635,7 +635,7 @@ class _Server:
         time.sleep(0.05)
         err = "\n".join(x for x in self._stderr if x)
         if port and "Address already in use" in err:
-            raise InputError(f"port {port} on 127.0.0.1 is already in use; choose another with --port or omit it")
+            raise InputError(f"port {port} on 127.0.0.1 is already in use; pass another port (CLI: --port) or none")
         raise LowLimbError(f"the meshcat server exited with code {self.proc.returncode}: {err[-800:]}")
 
     def stop(self):
@@ -986,7 +986,7 @@ class Viewer:
         target = 0.5 * (hip + foot) + 0.05 * ant
         soles = [pd.oMf[f[s]].translation for s in ("site_HEEL", "site_MT1", "site_MT5") if s in f]
         floor = min(float(np.dot(p, upv)) for p in soles) if soles else float(np.dot(foot, upv)) - 0.08
-        self._view = {"target": target, "eye": target + 1.05 * lat + 0.40 * ant + 0.12 * upv,
+        self._view = {"target": target, "eye": target + 0.85 * lat + 0.32 * ant + 0.10 * upv,
                       "lateral": lat, "anterior": ant, "up": upv, "floor": floor * upv}
 
     def _view_commands(self, target_m, eye_m) -> list:
@@ -1561,7 +1561,7 @@ class Viewer:
         js = (Path(_import_meshcat().__file__).parent / "viewer" / "dist" / "main.min.js").read_text(encoding="utf-8")
         cmds = ",\n".join('"' + base64.b64encode(c).decode("ascii") + '"' for c in self._record.commands())
         title = title or f"lowlimb — {self.model.subject.name} ({self.model.subject.side})"
-        hide = "" if controls else ".dg.ac { display: none !important; }"
+        hide = "" if controls else ".dg.main, .dg.ac { display: none !important; }"
         title_html = title.replace("&", "&amp;").replace("<", "&lt;")
         return (
             "<!DOCTYPE html>\n<html>\n<head>\n<meta charset=\"utf-8\">\n"
