@@ -158,7 +158,7 @@ def cmd_tables(args) -> int:
 
 
 def cmd_estimate(args) -> int:
-    from .estimation import Estimator, quasi_static_index, run_fdm
+    from .estimation import QUASI_STATIC_LIMIT, Estimator, quasi_static_index, run_fdm
     from .trial import read_trial
 
     h = _subject(args, floating=True, need_tables=(args.model == "sgm"))
@@ -168,10 +168,11 @@ def cmd_estimate(args) -> int:
     if args.model == "sgm":
         est = Estimator(h.model, h.muscle_set, h.tables)
         res = est.run(tr)
-        qsi = quasi_static_index(h.model, res.y, tr.rate_hz)
-        if qsi > 0.05:
-            print(f"warning: knee angular accelerations reach {qsi:.3f} g-equivalent (95th percentile |φ̈|/9.81); "
-                  "the quasi-static assumption is doubtful — compare with --model fdm", file=sys.stderr)
+        qsi = quasi_static_index(tr)
+        if qsi > QUASI_STATIC_LIMIT:
+            print(f"warning: the ankle centre accelerates at {qsi:.2f} g (95th percentile of |a|/g, local cubic fit); "
+                  f"above {QUASI_STATIC_LIMIT} g the quasi-static SGM neglects real inertial forces — use --model fdm",
+                  file=sys.stderr)
     else:
         res = run_fdm(h.model, h.muscle_set, tr, window=args.window)
     el = time.perf_counter() - t0
@@ -335,11 +336,29 @@ def cmd_simulate(args) -> int:
 
         subj = load_subject(args.subject, floating=True).model.subject
     model = model_from_subject(subj, floating=True)
+    mmap = None
+    if args.marker_set:
+        from .trial import load_marker_map
+
+        mmap = load_marker_map(args.marker_set, subj.side)
+
+    def lab(tr, movement: bool):
+        """A lab's view of the trial: static-only landmarks dropped from movement trials,
+        lab marker names."""
+        from .simulate import drop_landmarks, to_lab_names
+
+        if mmap is None:
+            return tr
+        if movement:
+            tr = drop_landmarks(tr, tuple(mmap.optional))
+        return to_lab_names(tr, mmap)
+
     if args.kind == "calibration":
         from calibration.calibrate import calibration_report
 
         trials = calibration_trials(model, noise_m=args.noise_mm * 1e-3, seed=args.seed)
         for k, tr in trials.items():
+            tr = lab(tr, movement=(k != "static"))
             write_trial(tr, out / f"{k}.c3d")
             write_trial(tr, out / f"{k}.npz")
         (out / "subject_truth.json").write_text(json.dumps(calibration_report(subj), indent=1) + "\n")
@@ -351,8 +370,13 @@ def cmd_simulate(args) -> int:
         sim = robot_knee_exercise(model, cycles=args.cycles, period_s=args.period_s, resist_nm=args.resist_nm,
                                   rate_hz=args.rate_hz)
     tr = sim.trial
+    if mmap is not None and mmap.clusters:
+        from .simulate import with_clusters
+
+        tr = with_clusters(model, tr, sim.q)
     if args.noise_mm > 0:
         tr = add_landmark_noise(tr, args.noise_mm * 1e-3, seed=args.seed)
+    tr = lab(tr, movement=True)
     write_trial(tr, out / f"{args.kind}.c3d")
     write_trial(tr, out / f"{args.kind}.npz")
     with open(out / "truth.csv", "w", encoding="utf-8") as fh:
@@ -451,6 +475,8 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--rate-hz", type=float, default=100.0)
     sm.add_argument("--resist-nm", type=float, default=20.0)
     sm.add_argument("--noise-mm", type=float, default=0.0)
+    sm.add_argument("--marker-set", help="write lab marker names of this marker map (e.g. cluster_lower_body: "
+                    "clusters in every trial, anatomical landmarks in the static trial only)")
     sm.add_argument("--out", required=True)
     sm.set_defaults(func=cmd_simulate)
 

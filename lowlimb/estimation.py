@@ -34,7 +34,7 @@ from .model import closure_q, coupling, create_data, inverse_dynamics
 from .realtime import knee_solve_fast
 from .muscles import length_gradients_q, path_state
 
-__all__ = ["STATUSES", "Estimate", "TrialEstimate", "Estimator", "run_fdm", "quasi_static_index"]
+__all__ = ["STATUSES", "Estimate", "TrialEstimate", "Estimator", "run_fdm", "quasi_static_index", "QUASI_STATIC_LIMIT"]
 
 #: Status codes of an estimate.
 STATUSES = (
@@ -567,15 +567,29 @@ def _trial_arrays(trial):
     return lm, np.asarray(trial.force_n, float), np.asarray(trial.moment_nm, float), np.asarray(trial.point_m, float)
 
 
-def quasi_static_index(model, y: np.ndarray, rate_hz: float, *, window: int = 11) -> float:
-    """Ratio of the knee's inertial generalized force to its gravity one, 95th percentile
-    over the trial — the measure ``lowlimb estimate`` uses to warn that the SGM's
-    quasi-static assumption is doubtful (above 0.05)."""
+def quasi_static_index(trial, *, window: int = 11) -> float:
+    """How far a trial is from quasi-static: the 95th percentile over frames of the largest
+    acceleration (local cubic fit) of the pelvis (mid-ASIS), knee (mid tibial epicondyles)
+    and ankle (mid-malleoli) centres, divided by g.
+
+    The SGM drops the inertial forces; they scale with the segments' accelerations relative
+    to gravity.  Slow squats and robot exercises stay below ~0.05; gait reaches 1–3.
+    ``lowlimb estimate`` warns above :data:`QUASI_STATIC_LIMIT`.
+    """
     from .derivatives import local_cubic_fit
 
-    fit = local_cubic_fit(np.asarray(y, float), rate_hz, window=window)
-    del model
-    return float(np.nanpercentile(np.abs(fit.acceleration[:, 3]), 95) / 9.81)
+    pts = np.stack([0.5 * (trial.landmark(a) + trial.landmark(b))
+                    for a, b in (("ASIS_ipsi", "ASIS_contra"), ("TE_lat", "TE_med"), ("MAL_lat", "MAL_med"))], axis=1)
+    if pts.shape[0] < window:
+        return float("nan")
+    fit = local_cubic_fit(pts, trial.rate_hz, window=window)
+    acc = np.linalg.norm(fit.acceleration, axis=2)
+    ok = np.all(np.isfinite(acc), axis=1)
+    return float(np.percentile(acc[ok].max(axis=1), 95) / 9.81) if ok.any() else float("nan")
+
+
+#: Above this quasi-static index (ankle acceleration / g) the SGM's assumption is doubtful.
+QUASI_STATIC_LIMIT = 0.1
 
 
 # --------------------------------------------------------------------------------------

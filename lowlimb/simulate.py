@@ -460,3 +460,223 @@ def to_lab_names(trial: Trial, marker_map) -> Trial:
 
     inv = dict(marker_map.landmarks)
     return replace(trial, landmark_names=tuple(inv.get(n, n) for n in trial.landmark_names))
+
+
+# --------------------------------------------------------------------------------------
+# Truth of a simulated trial, and writing it to disk
+# --------------------------------------------------------------------------------------
+
+__all__ += ["TRUTH_CRITERIA", "truth_forces", "truth_estimate", "write_simulated"]
+
+#: Muscle distribution criteria a simulated truth can use: ``"cubic"`` (min Σσ³, the
+#: default — *not* the estimators' criterion, so a comparison with them is not circular) and
+#: ``"quadratic"`` (min Σσ², the estimators' own eq. 10, for checks that must be circular).
+TRUTH_CRITERIA = ("cubic", "quadratic")
+
+
+def _true_rates(sim: SimulatedTrial) -> tuple[np.ndarray, np.ndarray]:
+    """ẏ and ÿ (n, 6 + 5) of a simulated trial: the pelvis twist (Pinocchio's LOCAL
+    free-flyer convention) and the joint rates, by central differences of the true
+    trajectories.
+
+    The pelvis twist at sample i is the derivative of ``log6(M_i⁻¹ M(t))`` at t_i (exact
+    for the body twist), its acceleration the derivative of that twist; second-order
+    stencils throughout (one-sided at the ends).  At 50 Hz on a 4-s squat the relative
+    error is ~1e-3 of quantities (τ_I, the segments' d'Alembert loads) that are themselves
+    below 1 % of the knee loads.
+    """
+    n = len(sim.y)
+    rate = sim.trial.rate_hz
+    h = 1.0 / rate
+    if n < 3:
+        raise InputError(f"a simulated trial needs at least 3 frames for its true rates (got {n})")
+    yd = np.gradient(np.asarray(sim.y, float), h, axis=0, edge_order=2)
+    ydd = np.gradient(yd, h, axis=0, edge_order=2)
+    poses = [pin.XYZQUATToSE3(np.asarray(b, float)) for b in sim.base_q]
+    vb = np.zeros((n, 6))
+    for i in range(n):
+        inv = poses[i].inverse()
+        if 0 < i < n - 1:
+            zp = pin.log6(inv * poses[i + 1]).vector
+            zm = pin.log6(inv * poses[i - 1]).vector
+            vb[i] = (zp - zm) / (2 * h)
+        elif i == 0:
+            z1 = pin.log6(inv * poses[1]).vector
+            z2 = pin.log6(inv * poses[2]).vector
+            vb[i] = (4 * z1 - z2) / (2 * h)
+        else:
+            z1 = pin.log6(inv * poses[n - 2]).vector
+            z2 = pin.log6(inv * poses[n - 3]).vector
+            vb[i] = -(4 * z1 - z2) / (2 * h)
+    ab = np.gradient(vb, h, axis=0, edge_order=2)
+    return np.concatenate([vb, yd], axis=1), np.concatenate([ab, ydd], axis=1)
+
+
+def truth_forces(sim: SimulatedTrial, model, muscle_set, *, criterion: str = "cubic") -> np.ndarray:
+    """The simulated subject's muscle forces (n, n_muscles), N.
+
+    The true τ_Mus on the knee (with inertia, :attr:`SimulatedTrial.tau_knee_nm`) shared
+    among the muscles on the *exact* knee moment arms (−∂L/∂φ through the closed chain, no
+    tables) at the true pose, by ``criterion``: ``"cubic"`` (min Σσ³ with F ≥ 0,
+    :func:`lowlimb.distribution.distribute_cubic`) — deliberately not the estimators' Σσ²,
+    so that estimates compared with this truth (or with EMG made from it) are not compared
+    with themselves — or ``"quadratic"`` (eq. 10 with F ≥ 0, circular on purpose).
+    """
+    from .distribution import distribute, distribute_cubic
+    from .muscles import moment_arms
+
+    if criterion not in TRUTH_CRITERIA:
+        raise InputError(f"criterion must be one of {TRUTH_CRITERIA} (got {criterion!r})")
+    if sim.q is None:
+        raise InputError("the simulated trial carries no q trajectory; simulate it with lowlimb.simulate")
+    dist = distribute_cubic if criterion == "cubic" else distribute
+    data = create_data(model)
+    areas = muscle_set.areas_m2
+    kidx = model.knee_index
+    out = np.zeros((len(sim.q), len(areas)))
+    for i, q in enumerate(sim.q):
+        C = moment_arms(model, muscle_set, data, q)[:, kidx]
+        out[i] = dist(C, areas, float(sim.tau_knee_nm[i]))
+    return out
+
+
+def truth_estimate(sim: SimulatedTrial, model, muscle_set, *, criterion: str = "cubic"):
+    """The truth of a simulated trial as a :class:`~lowlimb.estimation.TrialEstimate`
+    (``model="truth"``), comparable column by column with the SGM and FDM estimates.
+
+    - ``y``, ``tau_knee_nm``, ``tau_inertia_nm``: the simulation's own;
+    - ``forces_n``: :func:`truth_forces` (min Σσ³ on exact moment arms by default — a
+      different criterion from the estimators', see there);
+    - ligament and contact forces: the same tibia + foot free-body diagram as the FDM
+      (:func:`lowlimb.estimation.run_fdm`): muscles' pulls at their path vertices, the
+      patellar ligament from the patella's hinge equilibrium, the trial's (noise-free)
+      external wrench, gravity and the d'Alembert loads of tibia and foot from the true
+      motion (:func:`_true_rates`), solved by :func:`lowlimb.knee.solve_knee`.
+    """
+    from .estimation import GRAVITY, TrialEstimate
+    from .knee import knee_geometry, ligament_unit_load, solve_knee, unit_loads_exact
+    from .muscles import path_state
+
+    if not model.floating:
+        raise InputError("truth_estimate() needs the floating-base model the trial was simulated with")
+    tr = sim.trial
+    if not tr.has_wrench:
+        raise InputError("the simulated trial has no external wrench; simulate it with squat() or robot_knee_exercise()")
+    F_all = truth_forces(sim, model, muscle_set, criterion=criterion)
+    ydot, yddot = _true_rates(sim)
+    data = create_data(model)
+    pm, pd = model.pin_model, data.pin_data
+    subj = model.subject
+    ref = subj.knee.plane_M_tibia_ref
+    masses = {s: (subj.segments[s].mass_kg, subj.segments[s].com_m) for s in ("tibia", "foot")}
+    f, mo, pt = (np.asarray(a, float) for a in (tr.force_n, tr.moment_nm, tr.point_m))
+    n = tr.n_frames
+    acl, pcl, contact, tpl, mres = (np.zeros(n) for _ in range(5))
+    resultant = np.zeros((n, 3))
+    status = np.full(n, "ok", dtype=object)
+    for i in range(n):
+        q = np.asarray(sim.q[i], float)
+        _, v, a = inverse_dynamics(model, data, q, ydot[i], yddot[i])
+        st = path_state(model, muscle_set, data, q)
+        pin.forwardKinematics(pm, pd, q, v, a)
+        pin.updateFramePlacements(pm, pd)
+        Fu, Mu, pmu = unit_loads_exact(model, muscle_set, data, st)
+        fl, ml, mlp = ligament_unit_load(model, data)
+        oMt = pd.oMf[model.frame_id["tibia"]]
+        wRc = oMt.rotation @ ref.rotation.T
+        wOc = oMt.translation - wRc @ ref.translation_m
+        Rt = wRc.T
+        F = F_all[i]
+        t_pl = -float(F @ pmu) / mlp
+        force = F @ Fu + t_pl * fl
+        moment = F @ Mu + t_pl * ml
+        fe = Rt @ f[i]
+        force += fe
+        moment += Rt @ mo[i] + np.cross(Rt @ (pt[i] - wOc), fe)
+        for seg in ("tibia", "foot"):
+            mass, com = masses[seg]
+            c_w = pd.oMf[model.frame_id[seg]].act(com)
+            W = Rt @ (mass * GRAVITY)
+            force += W
+            moment += np.cross(Rt @ (c_w - wOc), W)
+        for jn in ("knee_acl_tibia", "ankle"):
+            j = model.joint_id[jn]
+            inertia = pm.inertias[j]
+            hw = pd.oMi[j].act(inertia * pd.a[j] + pd.v[j].cross(inertia * pd.v[j]))
+            fw, mw = -hw.linear, -hw.angular
+            force += Rt @ fw
+            moment += Rt @ (mw - np.cross(wOc, fw))
+        kf = solve_knee(knee_geometry(subj, float(sim.y[i, 3])), force, moment, t_pl)
+        if not kf.admissible:
+            status[i] = "no_tension_only_solution"
+        acl[i], pcl[i], contact[i], tpl[i], mres[i] = kf.acl_n, kf.pcl_n, kf.contact_n, t_pl, kf.moment_residual_nm
+        resultant[i] = kf.resultant_n
+    return TrialEstimate(
+        time_s=np.asarray(tr.time_s, float), status=status.astype(str), y=np.asarray(sim.y, float).copy(),
+        tau_knee_nm=np.asarray(sim.tau_knee_nm, float).copy(), forces_n=F_all, acl_n=acl, pcl_n=pcl,
+        contact_n=contact, patellar_ligament_n=tpl, resultant_n=resultant, moment_residual_nm=mres,
+        muscle_names=muscle_set.names, model="truth", tau_inertia_nm=np.asarray(sim.tau_inertia_nm, float).copy(),
+        notes={"criterion": criterion, "moment_arms": "exact (-dL/dphi through the closed chain)",
+               "rates": "central differences of the true trajectories"},
+    )
+
+
+def write_simulated(sim: SimulatedTrial, out_dir, *, name: str, truth, emg=None, trial: Trial | None = None,
+                    truth_file: str = "truth.csv") -> tuple:
+    """Write a simulated trial and its truth into ``out_dir``.
+
+    Files: ``<name>.c3d`` (markers in mm; the wrench on the foot — force plate or robot
+    sensor alike — as a type-2 force platform's six analog channels; EMG as analog
+    channels in V, declared in ``LOWLIMB:EMG_CHANNELS``), ``<name>.npz`` (exact) and
+    ``truth_file`` (``truth.csv``: the columns of ``lowlimb estimate``,
+    :meth:`~lowlimb.estimation.TrialEstimate.write_csv`, from :func:`truth_estimate`).
+
+    Parameters
+    ----------
+    sim : SimulatedTrial
+    out_dir : str or Path
+        Created if missing.
+    name : str
+        File stem of the trial.
+    truth : TrialEstimate
+        From :func:`truth_estimate` (``model="truth"``).
+    emg : lowlimb.emg.SyntheticEmg, optional
+        Synthetic EMG to store with the trial (:func:`lowlimb.emg.simulated_emg`); its
+        rate must be an integer multiple of the marker rate (C3D).
+    trial : Trial, optional
+        The trial to write instead of ``sim.trial`` (e.g. with landmark noise added by
+        :func:`add_landmark_noise`); same frames.
+
+    Returns
+    -------
+    tuple of Path
+        ``(<name>.c3d, <name>.npz, truth_file)``.
+    """
+    from dataclasses import replace
+    from pathlib import Path
+
+    from .trial import write_trial
+
+    if not isinstance(name, str) or not name or any(c in name for c in "/\\"):
+        raise InputError(f"name must be a plain file stem such as 'squat_L1' (got {name!r})")
+    if getattr(truth, "model", None) != "truth":
+        raise InputError("truth must be the TrialEstimate of truth_estimate(sim, model, muscle_set) (model='truth')")
+    tr = sim.trial if trial is None else trial
+    if tr.n_frames != sim.trial.n_frames or truth.n_frames != tr.n_frames:
+        raise InputError(
+            f"trial, simulation and truth must have the same frames (got {tr.n_frames}, {sim.trial.n_frames}, "
+            f"{truth.n_frames})"
+        )
+    if emg is not None:
+        from .emg import attach_emg
+
+        tr = attach_emg(tr, emg)
+    tr = replace(tr, metadata={**tr.metadata, "truth_file": truth_file,
+                               "truth_criterion": str(truth.notes.get("criterion", ""))})
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    c3d, npz, csv = out / f"{name}.c3d", out / f"{name}.npz", out / truth_file
+    write_trial(tr, c3d)
+    write_trial(tr, npz)
+    truth.write_csv(csv)
+    return (c3d, npz, csv)

@@ -27,12 +27,16 @@ the lengths and moment arms: chord k of muscle i is a unit rod mapped onto the s
 ``P[k] → P[k+1]`` of its polyline.
 
 Design notes.  The meshcat server runs in a child process (``python -m lowlimb.viewer
---serve-meshcat``) bound to 127.0.0.1 only (meshcat's own launcher listens on every
-interface); it keeps only the last value of each property (meshcat appends them, which
-grows without bound in a stream) and replays an animation after the objects it drives.
-Commands are pipelined over a ZMQ DEALER socket (one round trip per frame, not per
-object) with a timeout, so a dead server raises instead of hanging.  Every command is also
-recorded locally, so :meth:`Viewer.static_html` needs no server (``serve=False``).
+--serve-meshcat``, meshcat's ZMQ/websocket bridge subclassed) bound to 127.0.0.1 only
+(meshcat's own launcher listens on every interface).  A frame's ~170 commands travel as
+one ZMQ message (``lowlimb_batch``) and reach the page as one websocket message, which the
+served page unpacks (meshcat's page takes one command per message: per-command traffic
+was 3/4 of a frame's cost).  The server keeps only the last value of each property
+(meshcat appends them, which grows without bound in a stream) and replays an animation
+after the objects it drives.  Replies are awaited with a timeout, so a dead server raises
+instead of hanging; a plain meshcat server (``zmq_url=``) gets one message per command.
+Every command is also recorded locally, so :meth:`Viewer.static_html` needs no server
+(``serve=False``).
 
 meshcat, pyzmq and tornado are imported lazily: ``import lowlimb`` never imports them.
 """
@@ -71,6 +75,7 @@ __all__ = [
     "mesh_package_dir",
     "find_chromium",
     "force_colors",
+    "trial_configurations",
     "CHROMIUM_FLAGS",
     "SCENE_ROOT",
 ]
@@ -671,8 +676,9 @@ class Viewer:
         largest force shown so far (never shrinks while streaming).
     arrow_m_per_n : float
         Arrow length per newton (m/N).
-    up_axis : {"y", "z"}
-        The model world's vertical axis (ISB pelvis frames: y; most labs: z).
+    up_axis : {"y", "z"}, optional
+        The model world's vertical axis; default: against the model's gravity (fixed
+        pelvis: the pelvis frame, y up; floating base: the lab, z up).
     show_cylinders : bool
         Initial visibility of the wrapping cylinders (toggle in the page's scene tree).
     timeout_s : float
@@ -697,13 +703,16 @@ class Viewer:
         serve: bool = True,
         force_range_n: tuple[float, float] | None = None,
         arrow_m_per_n: float = 5e-4,
-        up_axis: str = "y",
+        up_axis: str | None = None,
         show_cylinders: bool = True,
         timeout_s: float = 20.0,
     ):
         _import_meshcat()
         from . import model as M
 
+        if up_axis is None:
+            g = np.asarray(model.pin_model.gravity.linear, float)
+            up_axis = "y" if abs(g[1]) > abs(g[2]) else "z"
         if up_axis not in ("y", "z"):
             raise InputError(f"up_axis must be 'y' or 'z', got {up_axis!r}")
         self.model = model
@@ -729,6 +738,7 @@ class Viewer:
         self._arrows: dict = {}
         self._arrow_nodes: dict = {}
         self._measured_nodes: set = set()
+        self._ligaments: dict = {}
         self._animated = False
         self._range_shown = None
         self._q = None
@@ -803,9 +813,27 @@ class Viewer:
         return muscle_set
 
     def _neutral_q(self) -> np.ndarray:
+        """The reference pose (loops closed): full extension, hip and ankle neutral; a
+        floating pelvis stands upright with the soles on the floor (z = 0)."""
         import pinocchio as pin
 
-        return pin.neutral(self.model.pin_model)
+        q = pin.neutral(self.model.pin_model)
+        if self.model.floating:
+            pm, pd = self.model.pin_model, self._data.pin_data
+            pin.forwardKinematics(pm, pd, q)
+            pin.updateFramePlacements(pm, pd)
+            f = self.model.frame_id
+            soles = [pd.oMf[f[n]].translation[1] for n in ("site_HEEL", "site_MT1", "site_MT5") if n in f]
+            q[:3] = (0.0, 0.0, -min(soles) if soles else 0.9)
+            q[3:7] = (math.sqrt(0.5), 0.0, 0.0, math.sqrt(0.5))  # pelvis y (up) → lab z
+        return q
+
+    def _q_from_y(self, y, base_q=None) -> np.ndarray:
+        from . import model as M
+
+        if self.model.floating and base_q is None:
+            raise InputError("a floating-base model needs the pelvis pose: pass base_q (x, y, z, qx, qy, qz, qw)")
+        return M.closure_q(self.model, self._data, np.asarray(y, float), base_q=base_q).copy()
 
     def _urdf_text(self) -> str:
         if self.model.urdf_path is not None and Path(self.model.urdf_path).exists():
@@ -976,11 +1004,20 @@ class Viewer:
         import pinocchio as pin
 
         pm, pd = self.model.pin_model, self._data.pin_data
-        pin.forwardKinematics(pm, pd, self._neutral_q())
+        q0 = self._neutral_q()
+        pin.forwardKinematics(pm, pd, q0)
         pin.updateFramePlacements(pm, pd)
         f = self.model.frame_id
         pel = pd.oMf[f["pelvis"]]
-        ant, upv, lat = pel.rotation[:, 0], pel.rotation[:, 1], pel.rotation[:, 2] * self.model.subject.side_sign
+        upv = np.eye(3)[1 if self.up_axis == "y" else 2]
+
+        def horizontal(v, fallback):
+            h = v - np.dot(v, upv) * upv
+            n = np.linalg.norm(h)
+            return h / n if n > 1e-6 else fallback
+
+        lat = horizontal(pel.rotation[:, 2] * self.model.subject.side_sign, np.cross(np.eye(3)[0], upv))
+        ant = horizontal(pel.rotation[:, 0], np.cross(upv, lat) * self.model.subject.side_sign)
         hip = pd.oMf[f["femur"]].translation
         foot = pd.oMf[f["foot"]].translation
         target = 0.5 * (hip + foot) + 0.05 * ant
@@ -1001,7 +1038,16 @@ class Viewer:
         Rx = np.array([[1.0, 0, 0], [0, 0, -1], [0, 1, 0]])
         rel = Rx.T @ (D @ (np.asarray(eye_m, float) - t))
         return [self._c_transform(SCENE_ROOT, root), self._c_transform("/Grid", grid),
+                self._c_transform(f"{SCENE_ROOT}/colorbar", self._colorbar_transform(t)),
                 self._c_property("/Cameras/default/rotated/<object>", "position", [float(x) for x in rel])]
+
+    def _colorbar_transform(self, target) -> np.ndarray:
+        """The colour bar beside the leg, facing the default camera (x right, y up)."""
+        v = self._view
+        T = np.eye(4)
+        T[:3, 0], T[:3, 1], T[:3, 2] = np.cross(v["up"], v["lateral"]), v["up"], v["lateral"]
+        T[:3, 3] = np.asarray(target) + 0.24 * v["anterior"] + 0.10 * v["up"] + 0.05 * v["lateral"]
+        return T
 
     def look_at(self, target_m, eye_m) -> None:
         """Point the page's camera from ``eye_m`` (3,) at ``target_m`` (3,), model world, m
@@ -1012,12 +1058,7 @@ class Viewer:
         """The colour bar (vertical, beside the leg, facing the default camera)."""
         import meshcat.geometry as mg
 
-        v = self._view
-        x = np.cross(v["up"], v["lateral"])
-        T = np.eye(4)
-        T[:3, 0], T[:3, 1], T[:3, 2] = x, v["up"], v["lateral"]
-        T[:3, 3] = v["target"] + 0.24 * v["anterior"] + 0.10 * v["up"] + 0.05 * v["lateral"]
-        self._colorbar_M = T
+        T = self._colorbar_transform(self._view["target"])
         h, w, n = 0.24, 0.018, len(_VIRIDIS) - 1
         ys = np.linspace(-h / 2, h / 2, n + 1)
         verts = np.array([[sx, y, 0.0] for y in ys for sx in (-w / 2, w / 2)])
@@ -1162,7 +1203,8 @@ class Viewer:
 
     # ---- one frame -----------------------------------------------------------------------
 
-    def _frame(self, q: np.ndarray, forces: np.ndarray, measured: dict, arrows: dict, *, force_range=None):
+    def _frame(self, q: np.ndarray, forces: np.ndarray, measured: dict, arrows: dict, *, force_range=None,
+               ligaments=None):
         """Everything that moves, for configuration q.
 
         Returns
@@ -1237,6 +1279,14 @@ class Viewer:
             rng = force_range if force_range is not None else self._force_range(forces)
             cols = force_colors(forces, rng)
             colors = {m: cols[i] for i, m in enumerate(self._muscles.names)}
+        # ligament tensions: arrows at the tibial end, along the ligament (the pull on the tibia)
+        if ligaments:
+            arrows = dict(arrows)
+            ends = {"acl": (a2, a1), "pcl": (b2, b1), "patellar_ligament": (lig_t, lig_p)}
+            for k, t_n in ligaments.items():
+                o, towards = ends[k]
+                d = towards - o
+                arrows.setdefault(k, (o.copy(), d / np.linalg.norm(d) * float(t_n)))
         # measured landmarks
         for name in sorted(self._measured_nodes):
             path = f"{R}/landmarks/measured/{_safe_name(name)}"
@@ -1306,7 +1356,7 @@ class Viewer:
 
     # ---- public drawing API -------------------------------------------------------------
 
-    def show(self, q, *, forces_n=None, landmarks=None, arrows=None) -> None:
+    def show(self, q, *, forces_n=None, landmarks=None, arrows=None, ligament_forces_n=None) -> None:
         """Draw configuration ``q``.
 
         Parameters
@@ -1323,6 +1373,9 @@ class Viewer:
             Force arrows, drawn ``arrow_m_per_n`` m per newton (names containing
             "external", "acl", "pcl", "ligament", "contact" get fixed colours).  None keeps
             the last ones; ``{}`` clears them.
+        ligament_forces_n : dict {"acl", "pcl", "patellar_ligament"} -> float, N, optional
+            Ligament tensions, drawn as arrows from the tibial attachment along the
+            ligament at this pose (NaN hides one).  None keeps the last ones.
         """
         q = self._check_q(q)
         if forces_n is not None:
@@ -1342,15 +1395,27 @@ class Viewer:
                     raise InputError(f"arrow {k!r} must be (origin (3,) m, vector (3,) N), got {v!r}") from None
                 parsed[str(k)] = (self._point(o, f"arrow {k!r} origin"), self._point(vec, f"arrow {k!r} vector"))
             self._arrows = parsed
+        if ligament_forces_n is not None:
+            self._ligaments = self._check_ligaments(ligament_forces_n)
         if self._animated:
             self._send([("set_animation", "", self._pack({"type": "set_animation", "animations": [],
                                                           "options": {"play": False, "repetitions": 1}, "path": ""}), None)])
             self._animated = False
             self._sent_cache.clear()  # the page may show any time of the old clip: resend everything
-        self._ensure_nodes(self._measured.keys(), self._arrows.keys())
-        frame = self._frame(q, self._forces, self._measured, self._arrows)
+        self._ensure_nodes(self._measured.keys(), list(self._arrows) + list(self._ligaments))
+        frame = self._frame(q, self._forces, self._measured, self._arrows, ligaments=self._ligaments)
         self._q = q.copy()
         self._send_changed(self._frame_commands(frame, None))
+
+    _LIGAMENTS = ("acl", "pcl", "patellar_ligament")
+
+    def _check_ligaments(self, lig) -> dict:
+        if not isinstance(lig, Mapping):
+            raise TypeError(f"ligament_forces_n must be a dict name -> N, got {type(lig)!r}")
+        bad = [k for k in lig if k not in self._LIGAMENTS]
+        if bad:
+            raise InputError(f"unknown ligaments {bad} (have: {', '.join(self._LIGAMENTS)})")
+        return {k: float(v) for k, v in lig.items()}
 
     def set_forces(self, forces_n) -> None:
         """Colour the muscles by force (``(n_muscles,)`` array or dict name → N; None: neutral)."""
@@ -1358,30 +1423,50 @@ class Viewer:
         if self._q is not None:
             self.show(self._q)
 
-    def update(self, estimate, *, landmarks=None, arrows=None) -> None:
-        """Draw one estimator frame: ``estimate.q`` and ``estimate.muscle_forces_n`` (or
-        ``forces_n``); a status other than ``"ok"`` shows neutral muscles."""
+    def update(self, estimate, *, base_q=None, landmarks=None, arrows=None) -> None:
+        """Draw one estimator frame (:class:`lowlimb.estimation.Estimate`).
+
+        The pose comes from ``estimate.q`` when it has one, else from its joint
+        coordinates ``estimate.y`` (loop closure; a floating model needs ``base_q``, the
+        pelvis pose).  Muscles take ``estimate.forces_n``, the ligaments ``acl_n``,
+        ``pcl_n`` and ``patellar_ligament_n``.  A frame whose ``status`` is not ``"ok"``
+        shows neutral muscles and no ligament arrows, and keeps the last pose when its
+        coordinates are NaN.
+        """
         q = getattr(estimate, "q", None)
+        y = getattr(estimate, "y", None)
+        if q is None and y is None:
+            raise TypeError(f"estimate must have a 'q' or 'y' attribute (the frame's pose), got {type(estimate)!r}")
+        ok = getattr(estimate, "status", "ok") == "ok"
         if q is None:
-            raise TypeError(f"estimate must have a 'q' attribute (the frame's configuration), got {type(estimate)!r}")
-        forces = getattr(estimate, "muscle_forces_n", None)
+            y = np.asarray(y, float)
+            q = self._q_from_y(y, base_q) if np.all(np.isfinite(y)) else self._q
+            if q is None:
+                q = self._neutral_q()
+        forces = getattr(estimate, "forces_n", None)
         if forces is None:
-            forces = getattr(estimate, "forces_n", None)
-        status = getattr(estimate, "status", "ok")
-        if forces is None or status != "ok":
+            forces = getattr(estimate, "muscle_forces_n", None)
+        if self._muscles is None:
+            forces = None
+        elif forces is None or not ok:
             forces = np.full(self._n_muscles, np.nan)
-        self.show(q, forces_n=forces if self._muscles is not None else None, landmarks=landmarks, arrows=arrows)
+        lig = {}
+        for k, attr in (("acl", "acl_n"), ("pcl", "pcl_n"), ("patellar_ligament", "patellar_ligament_n")):
+            v = getattr(estimate, attr, None)
+            if v is not None:
+                lig[k] = float(v) if ok else float("nan")
+        self.show(q, forces_n=forces, landmarks=landmarks, arrows=arrows, ligament_forces_n=lig)
 
     def polylines(self) -> dict:
         """The muscle paths (world, (m_i, 3)) of the last drawn configuration."""
         if self._muscles is None or self._q is None:
             return {}
-        return self._frame(self._q, self._forces, self._measured, self._arrows)[6]
+        return self._frame(self._q, self._forces, self._measured, self._arrows, ligaments=self._ligaments)[6]
 
     # ---- trial playback -----------------------------------------------------------------
 
-    def animate(self, qs, times_s, *, forces=None, landmarks=None, arrows=None, max_fps: float = 30.0,
-                play: bool = True) -> None:
+    def animate(self, qs, times_s, *, forces=None, landmarks=None, arrows=None, ligament_forces=None,
+                max_fps: float = 30.0, play: bool = True) -> None:
         """Load a trial into meshcat's animation player (page: Open Controls → Animations).
 
         Parameters
@@ -1394,6 +1479,8 @@ class Viewer:
         landmarks : dict name -> (n, 3) m, or a :class:`lowlimb.trial.Trial`, optional
             Measured landmarks (NaN rows hide a landmark in that frame).
         arrows : dict name -> (origins (n, 3) m, vectors (n, 3) N), optional
+        ligament_forces : dict {"acl", "pcl", "patellar_ligament"} -> (n,) N, optional
+            Ligament tensions, drawn along the ligaments (see :meth:`show`).
         max_fps : float
             Frames are decimated to at most this rate (every k-th frame).
         play : bool
@@ -1408,6 +1495,13 @@ class Viewer:
         F = self._trial_forces(forces, n)
         L = self._trial_landmarks(landmarks, n)
         A = self._trial_arrows(arrows, n)
+        G = {}
+        if ligament_forces is not None:
+            for k, v in self._check_ligaments({k: 0.0 for k in ligament_forces}).items():
+                arr = np.asarray(ligament_forces[k], float)
+                if arr.shape != (n,):
+                    raise InputError(f"ligament_forces[{k!r}] must have shape ({n},), got {arr.shape}")
+                G[k] = arr
         if not max_fps > 0:
             raise InputError(f"max_fps must be > 0, got {max_fps}")
         step = 1
@@ -1418,18 +1512,26 @@ class Viewer:
         fin = F[np.isfinite(F)]
         have_forces = fin.size > 0
         rng = self._force_range_fixed or (0.0, _nice_ceil(float(fin.max())) if have_forces else 1.0)
-        self._ensure_nodes(L.keys(), A.keys())
+        self._ensure_nodes(L.keys(), list(A) + list(G))
         frames = []
         for i in idx:
             meas = {k: v[i] for k, v in L.items()}
             arr = {k: (o[i], v[i]) for k, (o, v) in A.items()}
-            frames.append(self._frame(qs[i], F[i], meas, arr, force_range=rng))
+            frames.append(self._frame(qs[i], F[i], meas, arr, force_range=rng, ligaments={k: v[i] for k, v in G.items()}))
         # Frame 0 as the static state, then tracks for whatever varies.
         self._forces = F[idx[0]].copy()
         self._measured = {k: v[idx[0]] for k, v in L.items()}
         self._arrows = {k: (o[idx[0]], v[idx[0]]) for k, (o, v) in A.items()}
+        self._ligaments = {k: float(v[idx[0]]) for k, v in G.items()}
         self._q = qs[idx[0]].copy()
         self._send_changed(self._frame_commands(frames[0], rng if have_forces else None))
+        # frame the trial: orbit about the mean of the hip and foot over its frames
+        names0 = frames[0][0]
+        hip, foot = f"{SCENE_ROOT}/bones/femur", f"{SCENE_ROOT}/bones/foot"
+        if hip in names0 and foot in names0:
+            ih, jf = names0.index(hip), names0.index(foot)
+            target = np.mean([0.5 * (fr[2][ih] + fr[2][jf]) for fr in frames], axis=0) + 0.05 * self._view["anterior"]
+            self._send(self._view_commands(target, target + self._view["eye"] - self._view["target"]))
 
         times = [float(x) for x in (t[idx] - t[idx[0]])]
         anim = ma.Animation(default_framerate=1)
@@ -1595,14 +1697,15 @@ class Viewer:
 
 
 def export_html(model, qs, times_s, *, path, muscle_set="paper18", forces=None, landmarks=None, arrows=None,
-                max_fps: float = 30.0, force_range_n=None) -> Path:
+                ligament_forces=None, max_fps: float = 30.0, force_range_n=None) -> Path:
     """Write a trial's animation as one self-contained HTML file (no server, no network).
 
-    ``qs`` (n, nq) and ``times_s`` (n,) as for :meth:`Viewer.animate`; with one frame the
-    page shows that pose.  Returns the path written.
+    Arguments as for :meth:`Viewer.animate` (``qs`` (n, nq), ``times_s`` (n,) s); with one
+    frame the page shows that pose.  Returns the path written.
     """
     with Viewer(model, muscle_set=muscle_set, serve=False, force_range_n=force_range_n) as v:
-        v.animate(qs, times_s, forces=forces, landmarks=landmarks, arrows=arrows, max_fps=max_fps)
+        v.animate(qs, times_s, forces=forces, landmarks=landmarks, arrows=arrows, ligament_forces=ligament_forces,
+                  max_fps=max_fps)
         return v.save_html(path)
 
 
@@ -1637,13 +1740,13 @@ def render_thumbnail(model, path_png, *, q=None, size=(640, 480), muscle_set="pa
         try:
             _, err = proc.communicate(timeout=timeout_s)
         except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait()
             raise LowLimbError(f"headless Chromium did not render within {timeout_s:g} s") from None
         finally:
-            if proc.poll() is None:  # pragma: no cover
+            try:  # renderer and GPU processes too: they share the session's process group
                 os.killpg(proc.pid, signal.SIGKILL)
-                proc.wait()
+            except ProcessLookupError:
+                pass
+            proc.wait()
         if not shot.is_file() or shot.read_bytes()[:8] != b"\x89PNG\r\n\x1a\n":
             raise LowLimbError(f"headless Chromium wrote no screenshot (exit {proc.returncode}): "
                                f"{err.decode('utf-8', 'replace')[-600:]}")
@@ -1651,60 +1754,133 @@ def render_thumbnail(model, path_png, *, q=None, size=(640, 480), muscle_set="pa
     return out
 
 
-def _bundle_muscles(model, source):
-    """The muscle set stored beside a subject's model, else paper18 built on the subject."""
-    import json
+def trial_configurations(model, trial) -> np.ndarray:
+    """Configurations (n, nq) of a floating-base model from a trial's landmarks.
 
-    from . import muscles as mu
+    The pelvis pose and joint coordinates come from :func:`lowlimb.kinematics.coordinates_from_landmarks`,
+    then loop closure; a frame whose landmarks are missing or whose knee flexion is
+    outside the four-bar's range repeats the nearest earlier valid pose.
 
-    p = Path(str(source))
-    folder = p if p.is_dir() else p.parent if p.suffix else None
-    if folder is not None and str(source) != "generic" and folder.is_dir():
-        for cand in sorted(folder.glob("*.json")):
-            try:
-                d = json.loads(cand.read_text(encoding="utf-8"))
-            except (OSError, ValueError):
-                continue
-            if isinstance(d, dict) and d.get("format") == "lowlimb-muscle-paths":
-                return mu.muscle_set_from_json(d, source=str(cand))
-    return mu.build_muscles(model.subject, mu.load_muscle_set("paper18"))
+    Raises
+    ------
+    InputError
+        The model is not floating, the trial lacks canonical landmarks, or no frame gives
+        a pose.
+    """
+    import pinocchio as pin
+
+    from . import model as M
+    from .errors import ConvergenceError, ModelError
+    from .kinematics import coordinates_from_landmarks
+    from .landmarks import LANDMARKS
+
+    if not model.floating:
+        raise InputError("trial playback needs a floating-base model: load_model(..., floating=True)")
+    missing = [n for n in LANDMARKS if n not in trial.landmark_names]
+    if missing:
+        raise InputError(f"trial lacks landmarks {', '.join(missing)}; map the lab's names with a marker map")
+    kin = coordinates_from_landmarks(model, trial.select(list(LANDMARKS)))
+    data = M.create_data(model)
+    n = kin.y.shape[0]
+    qs = np.full((n, model.nq), np.nan)
+    for i in range(n):
+        y, R, p = kin.y[i], kin.pelvis_R[i], kin.pelvis_p_m[i]
+        if not (np.all(np.isfinite(y)) and np.all(np.isfinite(R)) and np.all(np.isfinite(p))):
+            continue
+        base = np.concatenate([p, pin.Quaternion(R).normalized().coeffs()])
+        try:
+            qs[i] = M.closure_q(model, data, y, base_q=base)
+        except (ModelError, ConvergenceError):
+            continue
+    good = np.flatnonzero(np.all(np.isfinite(qs), axis=1))
+    if good.size == 0:
+        raise InputError("no frame of the trial gives a pose (landmarks missing or outside the model's range)")
+    src = np.maximum.accumulate(np.where(np.all(np.isfinite(qs), axis=1), np.arange(n), -1))
+    src[src < 0] = good[0]
+    return qs[src]
 
 
-def view_main(subject_path_or_generic, *, trial_q=None, times=None, html_out=None, port=None) -> int:
+def view_main(subject_path_or_generic, *, trial=None, trial_q=None, times=None, html_out=None, port=None) -> int:
     """The ``lowlimb view`` command.
 
-    Loads the model (``"generic"``, a URDF or a bundle folder) with its muscles; shows the
-    neutral pose, or plays ``trial_q`` (n, nq) at ``times`` (n,) s.  With ``html_out`` it
-    writes one self-contained page and returns; otherwise it serves on 127.0.0.1, prints
-    the URL and blocks until Ctrl-C.  Returns the exit code (0).
+    Opens the subject (``"generic"``, a subject or bundle folder; its ``muscles.json`` when
+    present, else paper18) and shows the reference pose, or plays a trial:
+
+    - ``trial``: a trial file (``.c3d``, ``.npz``, …) or a :class:`lowlimb.trial.Trial`;
+      its landmarks give the poses (floating base), the estimator gives the muscle and
+      ligament forces when the subject has coefficient tables, and the foot wrench is
+      drawn as the "external" arrow;
+    - ``trial_q``: configurations (n, nq) with ``times`` (n,) s.
+
+    With ``html_out`` it writes one self-contained page and returns; otherwise it serves
+    on 127.0.0.1, prints the URL and blocks until Ctrl-C.  Returns the exit code (0).
 
     Raises
     ------
     InputError
         A trial of the wrong shape, ``trial_q`` without ``times``, or ``port`` in use.
     """
-    from . import model as M
+    from .bundle import load_subject
 
-    model = M.load_model(subject_path_or_generic)
-    muscles = _bundle_muscles(model, subject_path_or_generic)
+    if trial is not None and trial_q is not None:
+        raise InputError("give either trial (a file) or trial_q (configurations), not both")
     if trial_q is not None and times is None:
         raise InputError("trial_q needs its time stamps: pass times (n,) in seconds")
-    serve = html_out is None
-    with Viewer(model, muscle_set=muscles, serve=serve, port=port) as v:
-        if trial_q is not None:
-            v.animate(trial_q, times)
-        if html_out is not None:
-            out = v.save_html(html_out)
-            print(f"wrote {out}", flush=True)
-            return 0
-        print(f"lowlimb viewer: {v.url}  (Ctrl-C to stop)", flush=True)
-        try:
-            while v._server is None or v._server.proc.poll() is None:
+    try:
+        play = {}
+        if trial is not None:
+            handle = load_subject(subject_path_or_generic, floating=True)
+            play = _trial_playback(handle, trial)
+        else:
+            handle = load_subject(subject_path_or_generic, floating=False)
+            if trial_q is not None:
+                qa = np.asarray(trial_q, float)
+                if qa.ndim == 2 and qa.shape[1] == handle.model.nq + 7:  # a floating-base trial
+                    handle = load_subject(subject_path_or_generic, floating=True)
+                play = {"qs": qa, "times_s": times}
+        with Viewer(handle.model, muscle_set=handle.muscle_set, serve=html_out is None, port=port) as v:
+            if play:
+                v.animate(**play)
+            if html_out is not None:
+                out = v.save_html(html_out)
+                print(f"wrote {out}", flush=True)
+                return 0
+            print(f"lowlimb viewer: {v.url}  (Ctrl-C to stop)", flush=True)
+            while v._server is not None and v._server.proc.poll() is None:
                 time.sleep(0.2)
             raise LowLimbError("the meshcat server stopped unexpectedly")
-        except KeyboardInterrupt:
-            pass
-    return 0
+    except KeyboardInterrupt:  # Ctrl-C, at any point: the viewer (and its server) are closed
+        return 0
+
+
+def _trial_playback(handle, trial) -> dict:
+    """animate() arguments for a trial file or Trial on a subject handle."""
+    if isinstance(trial, (str, os.PathLike)):
+        from .trial import read_trial
+
+        trial = read_trial(trial, side=handle.model.subject.side)
+    trial = handle.prepare_trial(trial)
+    out = {"qs": trial_configurations(handle.model, trial), "times_s": trial.time_s, "landmarks": trial}
+    if trial.has_wrench:
+        out["arrows"] = {"external": (np.asarray(trial.point_m, float), np.asarray(trial.force_n, float))}
+        if handle.tables is not None:
+            from .estimation import Estimator
+
+            est = Estimator(handle.model, handle.muscle_set, handle.tables).run(trial)
+            bad = np.asarray(est.status) != "ok"
+            forces = np.array(est.forces_n, float)
+            forces[bad] = np.nan
+            out["forces"] = forces
+            lig = {}
+            for k, attr in (("acl", "acl_n"), ("pcl", "pcl_n"), ("patellar_ligament", "patellar_ligament_n")):
+                v = np.array(getattr(est, attr), float)
+                v[bad] = np.nan
+                lig[k] = v
+            out["ligament_forces"] = lig
+    if "forces" not in out:
+        print("note: no coefficient tables or no foot wrench: muscles are drawn without forces "
+              "(build tables with `lowlimb tables`)", flush=True)
+    return out
 
 
 # --------------------------------------------------------------------------------------
