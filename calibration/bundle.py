@@ -18,7 +18,7 @@ import tempfile
 from pathlib import Path
 
 import lowlimb
-from lowlimb.bundle import MANIFEST_FORMAT, MANIFEST_VERSION, sha256_file
+from lowlimb.bundle import MANIFEST_FORMAT, MANIFEST_VERSION, load_subject, manifest_digest, sha256_file
 from lowlimb.tables import save_tables
 from lowlimb.urdf import write_subject_model
 
@@ -62,15 +62,25 @@ def write_bundle(out_dir, subject, muscle_set, tables, report: dict, *, inputs: 
             "files": files,
             "inputs": {role: {"path": str(p), "sha256": sha256_file(Path(p))} for role, p in (inputs or {}).items()},
         }
+        manifest["manifest_sha256"] = manifest_digest(manifest)
         (tmp / "manifest.json").write_text(json.dumps(manifest, indent=1, sort_keys=True) + "\n", encoding="utf-8")
-        if out.exists():
-            old = out.parent / f".{out.name}.old-{os.getpid()}"
-            os.replace(out, old)
-            os.replace(tmp, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, out)
+        # read it back as lowlimb will, before it becomes visible
+        load_subject(tmp, floating=True, need_tables=True)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+    old = out.parent / f".{out.name}.old-{os.getpid()}"
+    moved = False
+    try:
+        if out.exists():
+            os.replace(out, old)
+            moved = True
+        os.replace(tmp, out)
+    except BaseException:
+        if moved and not out.exists():
+            os.replace(old, out)  # put the previous bundle back
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if moved:
+        shutil.rmtree(old, ignore_errors=True)
     return out

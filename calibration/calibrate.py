@@ -73,6 +73,18 @@ def static_landmarks(static) -> dict:
     return out
 
 
+def _check_units(trial, what: str) -> None:
+    """Refuse a trial whose pelvis width says millimetres (or centimetres)."""
+    if not all(n in trial.landmark_names for n in ("ASIS_ipsi", "ASIS_contra")):
+        return
+    d = np.linalg.norm(trial.landmark("ASIS_ipsi") - trial.landmark("ASIS_contra"), axis=1)
+    d = d[np.isfinite(d)]
+    if d.size and float(np.median(d)) > 2.0:
+        src = trial.metadata.get("source", what)
+        raise InputError(f"the {what} trial ({src}) looks like millimetres (inter-ASIS distance {np.median(d):.1f} 'm'); "
+                         "read it with its units or divide by 1000")
+
+
 def _pelvis_frames(trial, side_sign: float):
     pts = _need(trial, SEGMENT_LANDMARKS["pelvis"], "hip")
     L = {n: pts[:, i] for i, n in enumerate(SEGMENT_LANDMARKS["pelvis"])}
@@ -170,6 +182,9 @@ def calibrate(
             if tside is not None and str(tside).lower() != side_l:
                 raise InputError(f"the {what} trial is of the {tside} leg but --side is {side}; calibrate each leg with its own trials")
     lm = static_landmarks(static)
+    for tr, what in ((hip, "hip"), (knee, "knee")):
+        if tr is not None:
+            _check_units(tr, what)
     report: dict = {"side": side_l}
     cset = None
     if clusters:

@@ -21,7 +21,8 @@ from .model import LimbModel, load_model
 from .muscles import MuscleSet, build_muscles, muscle_set_from_json
 from .tables import CoefficientTables, load_tables
 
-__all__ = ["SubjectHandle", "load_subject", "MANIFEST_FORMAT", "MANIFEST_VERSION", "sha256_file", "cache_dir", "generic_tables"]
+__all__ = ["SubjectHandle", "load_subject", "MANIFEST_FORMAT", "MANIFEST_VERSION", "sha256_file", "cache_dir",
+           "generic_tables", "manifest_digest", "BUNDLE_FILES"]
 
 MANIFEST_FORMAT = "lowlimb-subject-bundle"
 MANIFEST_VERSION = 1
@@ -61,6 +62,15 @@ def sha256_file(path: Path) -> str:
     return h.hexdigest()
 
 
+#: Files a bundle may hold besides manifest.json.
+BUNDLE_FILES = ("subject.urdf", "subject.json", "muscles.json", "tables.npz", "clusters.json")
+
+
+def manifest_digest(manifest_without_digest: dict) -> str:
+    """SHA-256 of a manifest's canonical JSON (sorted keys), without its own digest field."""
+    return hashlib.sha256(json.dumps(manifest_without_digest, sort_keys=True).encode()).hexdigest()
+
+
 def cache_dir() -> Path:
     """Where lowlimb caches tables of the generic subject (``$LOWLIMB_CACHE`` or
     ``~/.cache/lowlimb``); created on first use, never at import."""
@@ -83,7 +93,21 @@ def _verify_manifest(folder: Path) -> dict:
             f"{mpath}: schema_version {manifest.get('schema_version')!r}; this lowlimb reads version {MANIFEST_VERSION} — "
             "recalibrate the subject with this version"
         )
-    for name, digest in manifest.get("files", {}).items():
+    files = manifest.get("files")
+    if not isinstance(files, dict) or not files:
+        raise BundleError(f"{mpath}: field 'files' (the SHA-256 of every bundle file) is missing; recalibrate")
+    claimed = manifest.get("manifest_sha256")
+    body = {k: v for k, v in manifest.items() if k != "manifest_sha256"}
+    if claimed != manifest_digest(body):
+        raise BundleError(
+            f"{mpath}: its own SHA-256 does not match (the manifest was edited after calibration); "
+            "recalibrate or restore manifest.json"
+        )
+    present = {p.name for p in folder.iterdir() if p.is_file() and p.name != "manifest.json" and not p.name.startswith(".")}
+    unlisted = sorted(present & set(BUNDLE_FILES) - set(files))
+    if unlisted:
+        raise BundleError(f"{folder}: file(s) {', '.join(unlisted)} are not listed in manifest.json; recalibrate")
+    for name, digest in files.items():
         f = folder / name
         if not f.exists():
             raise BundleError(f"{folder}: file {name} listed in manifest.json is missing")

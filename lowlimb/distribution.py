@@ -102,9 +102,13 @@ def distribute_qp(
     tau = np.atleast_1d(np.asarray(tau_nm, float))
     if C.shape[0] != tau.shape[0] or C.shape[1] != a.shape[0]:
         raise InputError(f"shapes do not match: C {C.shape}, areas {a.shape}, tau {tau.shape}")
-    # Work in stresses scaled to a typical magnitude so SLSQP's tolerances are meaningful.
+    # Unknowns x = σ/σ0 with σ0 = max|τ| / ‖B‖ (the stress scale the moments ask for), so
+    # that x is O(1) and SLSQP's tolerances are meaningful for any areas and moment arms.
     B = C * a
-    scale = max(float(np.max(np.abs(tau))), 1e-9)
+    nb = float(np.linalg.norm(B))
+    if nb == 0.0:
+        raise ConvergenceError("every muscle coefficient is zero: no muscle can produce a moment here")
+    scale = max(float(np.max(np.abs(tau))), 1e-9) / nb
     x0 = np.maximum(np.linalg.lstsq(B, tau / scale, rcond=None)[0], 0.0)
 
     def f(x):

@@ -244,7 +244,7 @@ def muscle_set_from_json(d: dict, *, source: str = "muscle file") -> MuscleSet:
 
 def _check_area(area: float, where: str) -> None:
     if not np.isfinite(area) or area <= 0:
-        raise InputError(f"{where}: area must be a positive cross-sectional area (got {area}); fix 'area_cm2'")
+        raise InputError(f"{where}: area must be a positive cross-sectional area (got {area}); fix its area field")
 
 
 # --------------------------------------------------------------------------------------
@@ -318,6 +318,10 @@ def build_muscles(subject, spec: dict | str = "paper18", *, reference_q=None) ->
     """
     if isinstance(spec, str):
         spec = load_muscle_set(spec)
+    else:
+        spec = dict(spec)
+        spec.setdefault("_source", "muscle set spec")
+        _validate_spec(spec)
     elems = _tlem_elements()
     scale = {s: np.asarray(subject.segments[s].scale, float) for s in MUSCLE_SEGMENTS}
     s_iso = {s: abs(np.linalg.det(scale[s])) ** (1.0 / 3.0) for s in MUSCLE_SEGMENTS}

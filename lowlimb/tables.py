@@ -20,6 +20,7 @@ from __future__ import annotations
 import hashlib
 import itertools
 import json
+import zipfile
 import math
 import sys
 import time
@@ -195,9 +196,9 @@ class CoefficientTables:
         u = (y[g.y_index] - g.start) / g.step
         if np.any(u < -1e-9) or np.any(u > g.n - 1 + 1e-9):
             return None
-        i = np.minimum(np.maximum(np.floor(u).astype(int), 0), g.n - 2)
+        i = np.minimum(np.maximum(np.floor(u).astype(int), 0), np.maximum(g.n - 2, 0))
         w = u - i
-        flat = (i + g.offsets) @ g.strides
+        flat = np.minimum(i + g.offsets, g.n - 1) @ g.strides  # a one-node axis: weight 0 on the clamp
         wc = np.prod(np.where(g.offsets == 1, w, 1.0 - w), axis=1)
         return wc @ g.values[flat]
 
@@ -205,9 +206,9 @@ class CoefficientTables:
     def _interp_batch(g: _Group, Y: np.ndarray):
         u = (Y[:, g.y_index] - g.start) / g.step
         ok = np.all((u >= -1e-9) & (u <= g.n - 1 + 1e-9), axis=1)
-        i = np.minimum(np.maximum(np.floor(u).astype(int), 0), g.n - 2)
+        i = np.minimum(np.maximum(np.floor(u).astype(int), 0), np.maximum(g.n - 2, 0))
         w = u - i
-        flat = (i[:, None, :] + g.offsets[None]) @ g.strides  # (nf, 2^d)
+        flat = np.minimum(i[:, None, :] + g.offsets[None], g.n - 1) @ g.strides  # (nf, 2^d)
         wc = np.prod(np.where(g.offsets[None] == 1, w[:, None, :], 1.0 - w[:, None, :]), axis=2)
         vals = np.einsum("fc,fcm->fm", wc, g.values[flat])
         vals[~ok] = np.nan
@@ -217,14 +218,16 @@ class CoefficientTables:
         groups = []
         for g in list(self.groups) + [self.ligament]:
             d = len(g.coords)
-            # corner order of itertools.product((0, 1), repeat=d): the first coordinate slowest
+            # corner order of itertools.product((0, 1), repeat=d): the first coordinate slowest;
+            # a one-node axis has no upper corner (its weight is 0): stay on the node
             deltas = [0]
             for j in range(d):
+                step_j = int(g.strides[j]) if int(g.n[j]) > 1 else 0
                 deltas = [x for x in deltas for _ in (0, 1)]
-                deltas = [x + (k % 2) * int(g.strides[j]) for k, x in enumerate(deltas)]
+                deltas = [x + (k % 2) * step_j for k, x in enumerate(deltas)]
             groups.append((
                 [int(i) for i in g.y_index], [float(x) for x in g.start], [float(x) for x in g.step],
-                [int(x) - 2 for x in g.n], [int(x) for x in g.strides], np.array(deltas, dtype=np.intp),
+                [max(int(x) - 2, 0) for x in g.n], [int(x) for x in g.strides], np.array(deltas, dtype=np.intp),
                 g.values, g.muscles, g.n_features, [float(x) - 1 + 1e-9 for x in g.n],
             ))
         object.__setattr__(self, "_fast", groups)
@@ -244,6 +247,7 @@ class CoefficientTables:
             for j, k in enumerate(yi):
                 u = (y[k] - start[j]) / step[j]
                 if u < -1e-9 or u > umax[j]:
+                    feat.fill(np.nan)
                     return feat, None, False
                 i = int(u)
                 if i > nmax[j]:
@@ -464,20 +468,25 @@ def load_tables(path: str | Path, *, model=None, muscle_set=None) -> Coefficient
         with np.load(path, allow_pickle=False) as z:
             header = json.loads(str(z["header"]))
             arrays = {k: z[k] for k in z.files}
-    except (OSError, ValueError, KeyError, EOFError) as e:
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile) as e:
         raise TableError(f"{path}: not a lowlimb table file ({e})") from e
     if header.get("format") != TABLE_FORMAT or header.get("version") != TABLE_VERSION:
         raise TableError(f"{path}: format {header.get('format')!r} v{header.get('version')}, expected {TABLE_FORMAT} v{TABLE_VERSION}")
     groups = []
-    for k, gd in enumerate(header["groups"]):
-        axes = [arrays[f"g{k}_axis{j}"] for j in range(len(gd["coords"]))]
-        groups.append(_make_group(gd["coords"], gd["muscles"], axes, arrays[f"g{k}_values"], N_MUSCLE_FEATURES))
-    ligament = _make_group(("knee_flexion",), np.array([0]), [arrays["lig_axis0"]], arrays["lig_values"], N_LIGAMENT_FEATURES)
+    try:
+        for k, gd in enumerate(header["groups"]):
+            axes = [arrays[f"g{k}_axis{j}"] for j in range(len(gd["coords"]))]
+            groups.append(_make_group(gd["coords"], gd["muscles"], axes, arrays[f"g{k}_values"], N_MUSCLE_FEATURES))
+        ligament = _make_group(("knee_flexion",), np.array([0]), [arrays["lig_axis0"]], arrays["lig_values"],
+                               N_LIGAMENT_FEATURES)
+        muscle_names, areas, ws, mh = header["muscle_names"], header["areas_m2"], header["workspace_rad"], header["model_hash"]
+    except (KeyError, ValueError, TypeError) as e:
+        raise TableError(f"{path}: incomplete table file (missing {e}); rebuild it with `lowlimb tables SUBJECT`") from e
     t = CoefficientTables(
-        muscle_names=tuple(header["muscle_names"]),
-        areas_m2=np.asarray(header["areas_m2"], float),
-        workspace=Workspace({k: tuple(v) for k, v in header["workspace_rad"].items()}),
-        model_hash=header["model_hash"],
+        muscle_names=tuple(muscle_names),
+        areas_m2=np.asarray(areas, float),
+        workspace=Workspace({k: tuple(v) for k, v in ws.items()}),
+        model_hash=mh,
         groups=tuple(groups),
         ligament=ligament,
         build_seconds=float(header.get("build_seconds", 0.0)),

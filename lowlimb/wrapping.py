@@ -166,7 +166,10 @@ class Cylinder:
                 f"Cylinder.axis must be a non-zero direction, got {axis.tolist()} "
                 f"(norm {norm:.3g}); give the axis direction, e.g. end_point - start_point"
             )
-        axis = axis / norm
+        if abs(norm - 1.0) > 4 * np.finfo(float).eps:
+            # an axis that is already unit stays bit-identical (a JSON round trip must not
+            # change the geometry's hash)
+            axis = axis / norm
         radius = _real(self.radius_m, "Cylinder.radius_m")
         if not (math.isfinite(radius) and radius > 0.0):
             raise ModelError(
