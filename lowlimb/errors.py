@@ -16,6 +16,7 @@ __all__ = [
     "BundleError",
     "TableError",
     "ConvergenceError",
+    "DependencyError",
 ]
 
 
@@ -45,3 +46,9 @@ class TableError(BundleError):
 
 class ConvergenceError(LowLimbError, RuntimeError):
     """An iterative solver (loop closure, optimisation) did not converge."""
+
+
+class DependencyError(LowLimbError, RuntimeError):
+    """An optional external program or package (a browser for the viewer tests and
+    thumbnails, the meshes of example-robot-data) is not available; the message says how
+    to install it."""

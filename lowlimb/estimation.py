@@ -71,6 +71,9 @@ class Estimate:
         Resultant femur-on-tibia force, tibia coupler frame.
     moment_residual_nm : float
         ICR moment balance of the free body (eq. 11 consistency).
+    q : (nq,) float or None
+        The closed-chain configuration (pelvis pose first) the estimate was computed at
+        (for the viewer); None when the frame could not be closed.
     """
 
     time_s: float
@@ -84,6 +87,7 @@ class Estimate:
     patellar_ligament_n: float
     resultant_n: np.ndarray
     moment_residual_nm: float
+    q: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -254,12 +258,20 @@ class Estimator:
         n = self.n_muscles
         try:
             lm = np.asarray(landmarks_m, dtype=float)
-            w = np.concatenate([np.ravel(force_n), np.ravel(moment_nm), np.ravel(point_m)]).astype(float)
+        except (TypeError, ValueError):
+            return _nan_estimate(time_s, "missing_landmarks", n)
+        try:
+            f = np.asarray(force_n, dtype=float)
+            mo = np.asarray(moment_nm, dtype=float)
+            pt = np.asarray(point_m, dtype=float)
         except (TypeError, ValueError):
             return _nan_estimate(time_s, "bad_wrench", n)
         if lm.shape != (len(LANDMARKS), 3) or not np.isfinite(lm).all():
             return _nan_estimate(time_s, "missing_landmarks", n)
-        if w.shape != (9,) or not np.isfinite(w).all():
+        if f.shape != (3,) or mo.shape != (3,) or pt.shape != (3,):
+            return _nan_estimate(time_s, "bad_wrench", n)
+        w = np.concatenate([f, mo, pt])
+        if not np.isfinite(w).all():
             return _nan_estimate(time_s, "bad_wrench", n)
         d = lm[self.checker.ia] - lm[self.checker.ib]
         dist = np.sqrt(np.einsum("ki,ki->k", d, d))
@@ -272,7 +284,6 @@ class Estimator:
         feat, lig, inside = self.tables.lookup_fast(y)
         if not inside:
             return _nan_estimate(time_s, "outside_workspace", n, yv)
-        f, mo, pt = w[:3], w[3:6], w[6:]
         tau, world_R_c, world_o_c = self._tau_knee(q, f, mo, pt)
         C = feat[:, 0]
         B = C * self.areas
@@ -306,7 +317,7 @@ class Estimator:
         p = self._chain._coupler(y[3])
         acl, pcl, contact, m_icr, ok = knee_solve_fast(self._chain, y[3], p, force, moment, self._normal)
         return Estimate(time_s, "ok" if ok else "no_tension_only_solution", yv, float(tau), F, acl, pcl, contact, t_pl,
-                        -np.array(force), m_icr)
+                        -np.array(force), m_icr, q.copy())
 
     def _foot_com_c(self, theta):
         """Foot CoM in the tibia coupler frame at ankle angle θ (rad): the CoM relative to

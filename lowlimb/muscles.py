@@ -169,6 +169,18 @@ class MuscleSet:
     def areas_m2(self) -> np.ndarray:
         return np.array([m.area_m2 for m in self.muscles])
 
+    def cylinders(self) -> tuple:
+        """The distinct wrapping surfaces: (segment, name, Cylinder) in first-use order."""
+        seen, out = set(), []
+        for m in self.muscles:
+            for w in m.wraps:
+                c = w.cylinder
+                key = (w.segment, w.name, tuple(c.point_m), tuple(c.axis), c.radius_m, c.side)
+                if key not in seen:
+                    seen.add(key)
+                    out.append((w.segment, w.name, c))
+        return tuple(out)
+
     def index(self, name: str) -> int:
         try:
             return self.names.index(name)

@@ -55,7 +55,7 @@ from pathlib import Path
 import numpy as np
 
 from .emg import EMG_CHANNELS
-from .errors import InputError, LowLimbError
+from .errors import InputError
 
 __all__ = [
     "PAPER_PORTIONS",
@@ -474,8 +474,10 @@ def truth_comparison(items: Sequence) -> dict:
     Returns
     -------
     dict
-        ``per_trial``: {name: {muscle or knee force: {rms_error_n, icc, n_samples, note}}};
-        ``summary``: {muscle: {rms_error_n_max, icc_min}} over trials.
+        ``per_trial``: {name: {muscle or knee force: {rms_error_n, icc, pearson_r, n_samples,
+        note}}}; ``summary``: {muscle: {rms_error_n_max, icc_min, pearson_r_min}} over trials.
+        ICC(A,1) penalises a difference of level (the two criteria share τ differently
+        among the muscles), Pearson's r only a difference of time course.
     """
     per = {}
     keys = None
@@ -495,14 +497,18 @@ def truth_comparison(items: Sequence) -> dict:
             m = valid(sgm) & valid(truth) & np.isfinite(a) & np.isfinite(b)
             rms = float(np.sqrt(np.mean((a[m] - b[m]) ** 2))) if m.any() else None
             v, _, note = _icc_or_none(a[m], b[m])
-            row[key] = {"rms_error_n": rms, "icc": v, "n_samples": int(m.sum()), "note": note}
+            r = (float(np.corrcoef(a[m], b[m])[0, 1]) if m.sum() > 2 and np.ptp(a[m]) > 0 and np.ptp(b[m]) > 0
+                 else None)
+            row[key] = {"rms_error_n": rms, "icc": v, "pearson_r": r, "n_samples": int(m.sum()), "note": note}
         per[name] = row
         keys = list(row)
     summary = {}
     for k in keys or []:
         rms = [per[n][k]["rms_error_n"] for n in per if per[n][k]["rms_error_n"] is not None]
         iccs = [per[n][k]["icc"] for n in per if per[n][k]["icc"] is not None]
-        summary[k] = {"rms_error_n_max": max(rms) if rms else None, "icc_min": min(iccs) if iccs else None}
+        rs = [per[n][k]["pearson_r"] for n in per if per[n][k]["pearson_r"] is not None]
+        summary[k] = {"rms_error_n_max": max(rms) if rms else None, "icc_min": min(iccs) if iccs else None,
+                      "pearson_r_min": min(rs) if rs else None}
     return _clean({"per_trial": per, "summary": summary, "icc_kind": "A,1",
                    "note": "truth muscle forces by min sum sigma^3 on exact moment arms; the SGM uses min sum "
                            "sigma^2 on tabulated coefficients, so agreement is not circular"})
@@ -737,9 +743,10 @@ def _tables_for_render(rep: dict) -> list:
     tc = rep["truth_comparison"]
     if tc is not None:
         trials = list(tc["per_trial"])
-        hdr = ["quantity"] + [f"{n}: RMS N / ICC" for n in trials] + ["RMS max (N)", "ICC min"]
+        hdr = ["quantity"] + [f"{n}: RMS N / ICC" for n in trials] + ["RMS max (N)", "ICC min", "Pearson r min"]
         rows = [[k] + [f"{_f(tc['per_trial'][n][k]['rms_error_n'], 1)} / {_f(tc['per_trial'][n][k]['icc'], 3)}" for n in trials]
-                + [_f(s["rms_error_n_max"], 1), _f(s["icc_min"], 3)] for k, s in tc["summary"].items()]
+                + [_f(s["rms_error_n_max"], 1), _f(s["icc_min"], 3), _f(s["pearson_r_min"], 3)]
+                for k, s in tc["summary"].items()]
         out.append(_Table("SGM against the simulated truth", hdr, rows, tc["note"]))
     return out
 
@@ -1037,10 +1044,7 @@ def report_main(subject, trial_paths: Sequence, out_dir, *, marker_map=None, tru
     names = [s if stems.count(s) == 1 else f"{p.parent.name}/{s}" for s, p in zip(stems, paths)]
     trials, truth = [], {}
     for k, (name, p) in enumerate(zip(names, paths)):
-        try:
-            tr = read_trial(p, marker_map=marker_map, side=side)
-        except LowLimbError:
-            raise
+        tr = read_trial(p, marker_map=marker_map, side=side)
         ld = tr.metadata.get("load_kg")
         trials.append((name, tr, None if ld is None else float(ld)))
         if truth_paths is not None:

@@ -65,7 +65,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import BundleError, InputError, LowLimbError
+from .errors import BundleError, DependencyError, InputError, LowLimbError
 
 __all__ = [
     "Viewer",
@@ -234,7 +234,7 @@ def find_chromium(explicit: str | os.PathLike | None = None) -> str:
 
     Raises
     ------
-    LowLimbError
+    DependencyError
         If none is found (Debian: ``apt-get install chromium``).
     """
     names = [str(explicit)] if explicit is not None else []
@@ -243,7 +243,7 @@ def find_chromium(explicit: str | os.PathLike | None = None) -> str:
         p = shutil.which(n)
         if p:
             return p
-    raise LowLimbError(
+    raise DependencyError(
         f"no Chromium found (tried {', '.join(names)}); install it (Debian: `apt-get install chromium`) "
         "or pass chromium='/path/to/chromium'"
     )

@@ -501,7 +501,7 @@ def test_marker_map_errors_name_file_and_field(tmp_path, content, match):
 
 
 def test_marker_map_lookup_errors(tmp_path):
-    with pytest.raises(InputError, match="no shipped marker map is named 'vicon'; shipped maps are: identity"):
+    with pytest.raises(InputError, match="no shipped marker map is named 'vicon'; shipped maps are: cluster_lower_body, identity"):
         load_marker_map("vicon", "right")
     with pytest.raises(InputError, match=r"marker map file .*missing\.json does not exist"):
         load_marker_map(tmp_path / "missing.json", "right")

@@ -1,0 +1,223 @@
+"""The validation report (lowlimb.report): tables regenerated from the data, files, errors,
+and the round trip simulated subject → noisy trials with EMG → SGM against the truth."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from lowlimb import emg as E
+from lowlimb import report as R
+from lowlimb import simulate as SIM
+from lowlimb.bundle import SubjectHandle, load_subject
+from lowlimb.errors import InputError
+from lowlimb.estimation import Estimator
+from lowlimb.tables import Workspace, build_tables, save_tables
+from lowlimb.trial import read_trial
+from lowlimb.urdf import write_subject_model
+
+#: The paper's three load levels (backpack mass, kg).
+LOADS_KG = (0.0, 6.0, 12.0)
+RATE_HZ = 50.0
+NOISE_M = 0.001
+#: The major vastus portions, which carry most of the extension moment under either criterion.
+MAJOR_VASTI = ("VasLatSup", "VasMedSup", "VasMedMed", "VasInt1", "VasInt2")
+VASTI = MAJOR_VASTI + ("VasLatInf", "VasMedInf")
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _coarse_workspace():
+    return Workspace.from_degrees(hip_flexion=(-10, 120, 10), hip_adduction=(-10, 10, 10), hip_rotation=(-10, 10, 10),
+                                  knee_flexion=(0, 120, 5), ankle_flexion=(-30, 40, 10))
+
+
+@pytest.fixture(scope="module")
+def subject_dir(tmp_path_factory):
+    """A known virtual subject written as a bundle folder with coarse tables (built once)."""
+    folder = tmp_path_factory.mktemp("subject")
+    write_subject_model(SIM.virtual_subject(seed=1), folder, name="virtual1")
+    h = load_subject(folder, floating=True)
+    save_tables(build_tables(h.model, h.muscle_set, _coarse_workspace()), folder / "tables.npz")
+    return folder
+
+
+@pytest.fixture(scope="module")
+def handle(subject_dir):
+    return load_subject(subject_dir, floating=True, need_tables=True)
+
+
+@pytest.fixture(scope="module")
+def trials(handle):
+    """Three 1-cycle squats at 50 Hz (L0, L1, L2), 1 mm landmark noise, synthetic EMG made
+    from their min Σσ³ truth; returns (report trials, truth dict, simulations)."""
+    m, ms = handle.model, handle.muscle_set
+    out, truth, sims = [], {}, {}
+    for k, load in enumerate(LOADS_KG):
+        sim = SIM.squat(m, load_kg=load, cycles=1, period_s=3.0, rate_hz=RATE_HZ)
+        tru = SIM.truth_estimate(sim, m, ms)
+        syn = E.simulated_emg(sim, m, ms, forces_n=tru.forces_n, seed=10 + k)
+        tr = E.attach_emg(SIM.add_landmark_noise(sim.trial, NOISE_M, seed=k), syn)
+        name = f"squat_L{k}"
+        out.append((name, tr, load))
+        truth[name] = tru
+        sims[name] = sim
+    return out, truth, sims
+
+
+@pytest.fixture(scope="module")
+def built(handle, trials, tmp_path_factory):
+    out_dir = tmp_path_factory.mktemp("report")
+    report_trials, truth, _ = trials
+    return out_dir, R.build_report(handle, report_trials, out_dir, truth=truth)
+
+
+def test_tables_are_regenerated_from_the_estimates(handle, trials, built):
+    out_dir, res = built
+    report_trials, truth, _ = trials
+    on_disk = json.loads((out_dir / "report.json").read_text())
+    assert on_disk == res["report"]
+    est = res["estimates"]
+    # the estimates are those of the data: the SGM rerun on the same trials gives them
+    sgm = Estimator(handle.model, handle.muscle_set, handle.tables)
+    for name, tr, _ in report_trials:
+        np.testing.assert_array_equal(sgm.run(tr).forces_n, est[name]["sgm"].forces_n)
+    names = [n for n, _, _ in report_trials]
+    assert on_disk["table1"] == R.table1([(ld, est[n]["fdm"]) for n, _, ld in report_trials])
+    assert on_disk["table2"] == R.table2([(n, est[n]["fdm"], est[n]["sgm"]) for n in names])
+    assert on_disk["table3"] == R.table3([(n, est[n]["sgm"], tr) for n, tr, _ in report_trials])
+    assert on_disk["predictive_check"] == R.predictive_check([(n, ld, est[n]["sgm"], tr) for n, tr, ld in report_trials])
+    assert on_disk["contact"] == R.contact_summary([(n, est[n]) for n in names], handle.model.subject.mass_kg)
+    assert on_disk["truth_comparison"] == R.truth_comparison([(n, est[n]["sgm"], truth[n]) for n in names])
+    assert on_disk["fig2"] == R.rectus_femoris_coefficients(handle.tables)
+    # a number read back against its definition: Table 1's L1 VasLatSup12 95th percentile
+    fdm = est["squat_L1"]["fdm"]
+    usable = np.isin(fdm.status, ("ok", "no_tension_only_solution"))
+    row = next(r for r in on_disk["table1"]["rows"] if r["portion"] == "VasLatSup12")
+    assert row["values"]["L1"]["p95_n"] == pytest.approx(np.percentile(fdm.force("VasLatSup")[usable], 95))
+
+
+def test_paper_checks_hold_on_the_simulated_subject(built):
+    rep = built[1]["report"]
+    for row in rep["table2"]["rows"]:  # check 1: quasi-static ≈ full dynamic
+        assert row["icc_min"] > 0.99, row["portion"]
+    for phase in ("extension", "flexion"):  # check 2: SGM force follows the EMG
+        for ch in R.REPORT_EMG_CHANNELS:
+            assert rep["table3"]["summary"][phase][ch]["mean"] > 0.9
+    pc = rep["predictive_check"]  # check 3: L1 forces predicted from L1 EMG
+    assert pc["available"] and pc["calibration_levels"] == ["L0", "L2"] and pc["predicted_levels"] == ["L1"]
+    for ch in R.REPORT_EMG_CHANNELS:
+        assert pc["predictions"]["squat_L1"][ch]["icc"] > 0.9
+    print("\nTable 2 (FDM vs SGM), worst over trials: " + ", ".join(
+        f"{r['portion']} SEM {r['sem_max_n']:.3f} N ICC {r['icc_min']:.5f}" for r in rep["table2"]["rows"]))
+    c = rep["contact"]
+    print("peak contact (SGM): " + ", ".join(f"{n} {d['sgm']['peak_pct_bw']:.0f} % BW" for n, d in c["per_trial"].items())
+          + f"; in vivo knee bend {c['reference']['peak_pct_bw']:.0f} % BW (Kutzner 2010)")
+    print("Table 3: " + json.dumps(rep["table3"]["summary"]))
+    print("predictive check: " + ", ".join(f"{ch} ICC {pc['predictions']['squat_L1'][ch]['icc']:.3f} SEM "
+                                           f"{pc['predictions']['squat_L1'][ch]['sem_n']:.1f} N" for ch in R.REPORT_EMG_CHANNELS))
+
+
+def test_round_trip_sgm_against_the_truth(built):
+    """Simulated subject → 1 mm noisy landmarks → SGM, against the truth's min Σσ³ forces
+    (a different criterion: agreement is not circular)."""
+    tc = built[1]["report"]["truth_comparison"]
+    print("\nSGM vs truth (min Σσ³), worst over the three squats:")
+    print(f"  {'quantity':18s} {'RMS err N':>9s} {'ICC(A,1)':>9s} {'Pearson r':>9s}")
+    def fmt(v, nd):
+        return "—" if v is None else f"{v:.{nd}f}"
+
+    for k, s in tc["summary"].items():
+        print(f"  {k:18s} {fmt(s['rms_error_n_max'], 1):>9s} {fmt(s['icc_min'], 3):>9s} {fmt(s['pearson_r_min'], 3):>9s}")
+    for m in MAJOR_VASTI:
+        assert tc["summary"][m]["icc_min"] > 0.8, m
+    for m in VASTI:
+        assert tc["summary"][m]["pearson_r_min"] > 0.95, m
+    assert tc["summary"]["contact"]["icc_min"] > 0.99
+
+
+def test_page_and_figures_exist(built):
+    out_dir, res = built
+    files = res["files"]
+    pngs = [p for n, p in files.items() if n.endswith(".png")]
+    assert {"fig2_rectus_femoris.png", "fig3_squat_L1.png", "contact_peak.png"} <= {p.name for p in pngs}
+    assert {f"forces_squat_L{k}.png" for k in range(3)} <= {p.name for p in pngs}
+    for p in pngs:
+        data = p.read_bytes()
+        assert data[:8] == PNG_SIGNATURE and len(data) > 1000, p.name
+    page = (out_dir / "index.html").read_text(encoding="utf-8")
+    assert "http://" not in page and "https://" not in page
+    assert page.count("src='data:image/png;base64,") == len(pngs)
+    assert "Table 1" in page and "Table 2" in page and "Table 3" in page and "Predictive check" in page
+    md = (out_dir / "report.md").read_text(encoding="utf-8")
+    for p in pngs:
+        assert f"]({p.name})" in md
+    assert "min Σσ³" in md  # the report says the EMG and the truth are not the estimator's criterion
+
+
+def test_report_main_reads_written_c3d(subject_dir, handle, trials, tmp_path, capsys):
+    report_trials, truth, sims = trials
+    name, tr, _ = report_trials[1]
+    sim = sims[name]
+    syn = E.simulated_emg(sim, handle.model, handle.muscle_set, forces_n=truth[name].forces_n, seed=11)
+    c3d, _, csv = SIM.write_simulated(sim, tmp_path / "data", name=name, truth=truth[name], emg=syn,
+                                      trial=SIM.add_landmark_noise(sim.trial, NOISE_M, seed=1))
+    assert read_trial(c3d).emg_names == ("VL", "VM", "BF", "GAS")
+    assert R.report_main(str(subject_dir), [str(c3d)], tmp_path / "out", truth_paths=[str(csv)]) == 0
+    rep = json.loads((tmp_path / "out" / "report.json").read_text())
+    assert rep["trials"][0]["load_kg"] == 6.0 and rep["trials"][0]["emg_channels"] == ["VL", "VM", "BF", "GAS"]
+    assert rep["predictive_check"]["available"] is False and "three or more load levels" in rep["predictive_check"]["reason"]
+    assert rep["truth_comparison"]["summary"]["VasLatSup"]["icc_min"] > 0.8
+    assert "peak contact" in capsys.readouterr().out
+
+
+# --------------------------------------------------------------------------------------
+# Bad input
+# --------------------------------------------------------------------------------------
+
+
+def test_trial_without_force_data(handle, trials, tmp_path):
+    name, tr, load = trials[0][0]
+    with pytest.raises(InputError, match=r"trial 'squat_L0' has no force data \(force_n, moment_nm, point_m\)"):
+        R.build_report(handle, [(name, tr.with_wrench(None), load)], tmp_path)
+
+
+def test_emg_channel_names_that_do_not_match(handle, trials, tmp_path):
+    name, tr, load = trials[0][0]
+    lab = dataclasses.replace(tr, emg_names=("EMG1", "EMG2", "BF", "GAS"))
+    with pytest.raises(InputError, match=r"EMG channel\(s\) VL, VM not found — expected VL, VM .*found EMG1, EMG2, BF, GAS"):
+        R.build_report(handle, [(name, lab, load)], tmp_path)
+
+
+def test_trials_of_different_subjects(handle, trials, tmp_path):
+    (n0, t0, l0), (n1, t1, l1) = trials[0][:2]
+    other = dataclasses.replace(t1, metadata={**t1.metadata, "subject": "someone_else"})
+    with pytest.raises(InputError, match=r"different subjects in one report \(squat_L0: 'virtual1', squat_L1: 'someone_else'\)"):
+        R.build_report(handle, [(n0, t0, l0), (n1, other, l1)], tmp_path)
+
+
+def test_other_bad_inputs(handle, trials, tmp_path):
+    (n0, t0, l0), (n1, t1, l1) = trials[0][:2]
+    truth = trials[1]
+    with pytest.raises(InputError, match="non-empty list"):
+        R.build_report(handle, [], tmp_path)
+    with pytest.raises(InputError, match="appears twice"):
+        R.build_report(handle, [(n0, t0, l0), (n0, t1, l1)], tmp_path)
+    with pytest.raises(InputError, match="load_kg must be a finite number ≥ 0"):
+        R.build_report(handle, [(n0, t0, -6.0)], tmp_path)
+    with pytest.raises(InputError, match="truth given for unknown trial"):
+        R.build_report(handle, [(n0, t0, l0)], tmp_path, truth={"nope": truth[n0]})
+    no_tables = SubjectHandle(handle.model, handle.muscle_set, None)
+    with pytest.raises(InputError, match="has no coefficient tables"):
+        R.build_report(no_tables, [(n0, t0, l0)], tmp_path)
+    with pytest.raises(InputError, match="give at least one trial file"):
+        R.report_main("generic", [], tmp_path)
+    with pytest.raises(InputError, match="one CSV per trial"):
+        R.report_main("generic", ["a.c3d"], tmp_path, truth_paths=[])
+    with pytest.raises(InputError, match="column\\(s\\) .* missing"):
+        bad = tmp_path / "bad.csv"
+        bad.write_text("time_s,x\n0,1\n")
+        R.read_estimate_csv(bad)
+    assert not (tmp_path / "index.html").exists()  # nothing written on bad input
