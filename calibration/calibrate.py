@@ -230,7 +230,9 @@ def calibrate(
         phi, K_p_T, R_ref = _knee_motion(knee, pre, hjc)
         c, lo_deg = _coupler_point_at_zero(phi, K_p_T[:, :2])
         bounds = fourbar_bounds(c, scale=s_knee)
-        res = fbk.synthesize(phi, K_p_T[:, :2], c, bounds, seed=synthesis_seed)
+        # the linkage must assemble over the tables' workspace (a few degrees of hyperextension too)
+        res = fbk.synthesize(phi, K_p_T[:, :2], c, bounds, seed=synthesis_seed,
+                             check_range_rad=(math.radians(-5.0), math.radians(120.0)))
         plane_ref = Placement(R_ref, np.array([c[0], c[1], float(np.mean(K_p_T[:, 2]))]))
         subj = make_subject(mass_kg, height_m, sex, side_l, name=name, landmarks_m=lm, hjc_in_pelvis_m=hjc,
                             fourbar=res.fourbar, plane_M_tibia_ref=plane_ref, fourbar_fit_rms_m=res.rms_m)

@@ -31,7 +31,6 @@ from .kinematics import LandmarkChecker, coordinates_from_landmarks, frame_offse
 from .knee import KneeForces, knee_geometry, ligament_unit_load, solve_knee, unit_loads_exact
 from .landmarks import LANDMARKS
 from .model import closure_q, coupling, create_data, inverse_dynamics
-from .realtime import knee_solve_fast
 from .muscles import length_gradients_q, path_state
 
 __all__ = ["STATUSES", "Estimate", "TrialEstimate", "Estimator", "run_fdm", "quasi_static_index", "QUASI_STATIC_LIMIT"]
@@ -49,6 +48,9 @@ STATUSES = (
 )
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
+#: Status of each non-zero code of :func:`lowlimb._rtkernels.front`.
+_FRONT_STATUS = {1: "closure_failed", 2: "implausible_landmarks", 3: "implausible_landmarks", 4: "missing_landmarks",
+                 5: "bad_wrench", 6: "outside_workspace"}
 
 
 @dataclass(frozen=True)
@@ -237,8 +239,100 @@ class Estimator:
             k += len(rows)
         jt = model.pin_model.frames[self._tibia_fid]
         self._tib_joint, self._tib_place = jt.parentJoint, jt.placement
+        self._setup_kernels()
 
     # ---------------------------------------------------------------------------------
+    def _setup_kernels(self):
+        """Pack the constants and table groups for :mod:`lowlimb._rtkernels`."""
+        from . import _rtkernels as K_
+
+        model, subj, tb = self.model, self.model.subject, self.tables
+        groups = list(tb.groups) + [tb.ligament]
+        ng = len(groups)
+        dmax = max(len(g.coords) for g in groups)
+        self._gy = np.zeros((ng, dmax), dtype=np.int64)
+        self._gstart = np.zeros((ng, dmax))
+        self._gstep = np.ones((ng, dmax))
+        self._gn = np.ones((ng, dmax), dtype=np.int64)
+        self._gstride = np.zeros((ng, dmax), dtype=np.int64)
+        self._gndim = np.zeros(ng, dtype=np.int64)
+        self._goff = np.zeros(ng, dtype=np.int64)
+        self._gwidth = np.zeros(ng, dtype=np.int64)
+        self._gdoff = np.zeros(ng, dtype=np.int64)
+        self._gndelta = np.zeros(ng, dtype=np.int64)
+        self._gmoff = np.zeros(ng, dtype=np.int64)
+        vals, deltas, mus = [], [], []
+        off = doff = moff = 0
+        for k, g in enumerate(groups):
+            d = len(g.coords)
+            self._gndim[k] = d
+            self._gy[k, :d] = g.y_index
+            self._gstart[k, :d] = g.start
+            self._gstep[k, :d] = g.step
+            self._gn[k, :d] = g.n
+            self._gstride[k, :d] = g.strides
+            dl = [0]
+            for j in range(d):
+                sj = int(g.strides[j]) if int(g.n[j]) > 1 else 0
+                dl = [x for x in dl for _ in (0, 1)]
+                dl = [x + (i % 2) * sj for i, x in enumerate(dl)]
+            self._gwidth[k] = g.values.shape[1]
+            self._goff[k] = off
+            self._gdoff[k] = doff
+            self._gndelta[k] = len(dl)
+            self._gmoff[k] = moff
+            vals.append(np.ascontiguousarray(g.values).ravel())
+            deltas += dl
+            if k < ng - 1:
+                mus += [int(i) for i in g.muscles]
+                moff += len(g.muscles)
+            off += g.values.size
+            doff += len(dl)
+        self._gvalues = np.concatenate(vals)
+        self._gdeltas = np.array(deltas, dtype=np.int64)
+        self._gmus = np.array(mus + [0], dtype=np.int64)
+        gi = np.zeros((ng, K_.GI_COLS), dtype=np.int64)
+        gf = np.zeros((ng, K_.GF_COLS))
+        gi[:, K_._GI_NDIM], gi[:, K_._GI_OFF], gi[:, K_._GI_WIDTH] = self._gndim, self._goff, self._gwidth
+        gi[:, K_._GI_DOFF], gi[:, K_._GI_NDELTA], gi[:, K_._GI_MOFF] = self._gdoff, self._gndelta, self._gmoff
+        gi[:, K_._GI_Y:K_._GI_Y + dmax] = self._gy
+        gi[:, K_._GI_N:K_._GI_N + dmax] = self._gn
+        gi[:, K_._GI_STRIDE:K_._GI_STRIDE + dmax] = self._gstride
+        gf[:, K_._GF_START:K_._GF_START + dmax] = self._gstart
+        gf[:, K_._GF_STEP:K_._GF_STEP + dmax] = self._gstep
+        self._gint, self._gfloat = gi, gf
+        ck = self.checker
+        self._ia, self._ib = np.asarray(ck.ia, dtype=np.int64), np.asarray(ck.ib, dtype=np.int64)
+        self._ref = np.asarray(ck.ref, dtype=float)
+        self._w = np.zeros(9)
+        self._feat = np.zeros((self.n_muscles, 8))
+        self._lig = np.zeros(7)
+        # free-body constants
+        Q = np.zeros(K_.Q_SIZE)
+        Q[K_._Q_MT], Q[K_._Q_MF] = self._mt, self._mf
+        Q[K_._Q_TIBCOM:K_._Q_TIBCOM + 3] = self._tib_com_c
+        Q[K_._Q_COMREL:K_._Q_COMREL + 3] = self._com_rel
+        Q[K_._Q_ANKAX:K_._Q_ANKAX + 3] = self._ank_axis
+        Q[K_._Q_AJC:K_._Q_AJC + 3] = self._ajc
+        Q[K_._Q_REFR:K_._Q_REFR + 9] = self._refR.ravel()
+        Q[K_._Q_REFP:K_._Q_REFP + 3] = self._refp
+        Q[K_._Q_NORMAL:K_._Q_NORMAL + 2] = self._normal
+        Q[K_._Q_G:K_._Q_G + 3] = GRAVITY
+        Q[K_._Q_TIBPLACE_R:K_._Q_TIBPLACE_R + 9] = self._tib_place.rotation.ravel()
+        Q[K_._Q_TIBPLACE_P:K_._Q_TIBPLACE_P + 3] = self._tib_place.translation
+        self._Q = Q
+        self._rows = [np.array(c.rows, dtype=np.int64) for c in model.closures]
+        self._kv64 = np.asarray(self._kv, dtype=np.int64)
+        self._F = np.zeros(self.n_muscles)
+        self._out = np.zeros(12)
+        self._K = K_
+        # compile (or load from the cache) once, here, not in the first real-time step
+        from .simulate import landmarks_at
+
+        q0 = closure_q(model, create_data(model), np.zeros(5))
+        lm0 = landmarks_at(model, create_data(model), q0)
+        self.step(lm0, np.zeros(3), np.zeros(3), np.zeros(3))
+
     def step(self, landmarks_m, force_n, moment_nm, point_m, *, time_s: float = 0.0) -> Estimate:
         """Estimate one frame (the real-time path).
 
@@ -266,137 +360,37 @@ class Estimator:
             pt = np.asarray(point_m, dtype=float)
         except (TypeError, ValueError):
             return _nan_estimate(time_s, "bad_wrench", n)
-        if lm.shape != (len(LANDMARKS), 3) or not np.isfinite(lm).all():
+        if lm.shape != (len(LANDMARKS), 3):
             return _nan_estimate(time_s, "missing_landmarks", n)
         if f.shape != (3,) or mo.shape != (3,) or pt.shape != (3,):
             return _nan_estimate(time_s, "bad_wrench", n)
-        w = np.concatenate([f, mo, pt])
-        if not np.isfinite(w).all():
-            return _nan_estimate(time_s, "bad_wrench", n)
-        d = lm[self.checker.ia] - lm[self.checker.ib]
-        dist = np.sqrt(np.einsum("ki,ki->k", d, d))
-        if np.any(np.abs(dist - self.checker.ref) > self.checker.tolerance_m):
-            return _nan_estimate(time_s, "implausible_landmarks", n)
-        y, q = self._chain.solve(lm.tolist())
-        yv = np.array(y)
-        if q is None:
-            return _nan_estimate(time_s, "closure_failed", n, yv)
-        feat, lig, inside = self.tables.lookup_fast(y)
-        if not inside:
-            return _nan_estimate(time_s, "outside_workspace", n, yv)
-        tau, world_R_c, world_o_c = self._tau_knee(q, f, mo, pt)
-        C = feat[:, 0]
-        B = C * self.areas
-        if tau >= 0:
-            Bs = np.maximum(B, 0.0)
-        else:
-            Bs = np.minimum(B, 0.0)
-        ss = float(Bs @ Bs)
-        if ss <= 0.0:
-            return _nan_estimate(time_s, "no_muscle_for_moment", n, yv)
-        F = self.areas * Bs * (tau / ss)  # eq. 10 with the active set (eq. 9, F ≥ 0)
-        # knee free-body diagram (tibia + foot) in the coupler frame: one product gives the
-        # muscles' resultant force, moment and patellar-hinge moment
-        G = (F @ feat).tolist()
-        lg = lig.tolist()
-        t_pl = -G[7] / lg[6]
-        Rt = world_R_c.T
-        fe = (Rt @ f).tolist()
-        r_pt = (Rt @ (pt - world_o_c)).tolist()
-        me = (Rt @ mo).tolist()
-        g_c = (Rt @ GRAVITY).tolist()
-        c_foot = self._foot_com_c(y[4])
-        ct = self._tib_com_c
-        mt, mf = self._mt, self._mf
-        force = [G[1 + i] + t_pl * lg[i] + fe[i] + (mt + mf) * g_c[i] for i in range(3)]
-        Wt = [mt * g for g in g_c]
-        Wf = [mf * g for g in g_c]
-        cx = _cross_t
-        m1, m2, m3 = cx(r_pt, fe), cx(ct, Wt), cx(c_foot, Wf)
-        moment = [G[4 + i] + t_pl * lg[3 + i] + me[i] + m1[i] + m2[i] + m3[i] for i in range(3)]
-        p = self._chain._coupler(y[3])
-        acl, pcl, contact, m_icr, ok = knee_solve_fast(self._chain, y[3], p, force, moment, self._normal)
-        return Estimate(time_s, "ok" if ok else "no_tension_only_solution", yv, float(tau), F, acl, pcl, contact, t_pl,
-                        -np.array(force), m_icr, q.copy())
-
-    def _foot_com_c(self, theta):
-        """Foot CoM in the tibia coupler frame at ankle angle θ (rad): the CoM relative to
-        the ankle centre, turned about the ankle axis (Rodrigues), then into the coupler frame."""
-        v = self._com_rel_t  # foot CoM − AJC, reference foot orientation, tibia frame
-        a = self._ank_axis_t
-        c, s = math.cos(theta), math.sin(theta)
-        axv = _cross_t(a, v)
-        av = (a[0] * v[0] + a[1] * v[1] + a[2] * v[2]) * (1.0 - c)
-        r = [self._ajc_t[i] + v[i] * c + axv[i] * s + a[i] * av for i in range(3)]
-        R, o = self._refR_t, self._refp_t
-        return [R[i][0] * r[0] + R[i][1] * r[1] + R[i][2] * r[2] + o[i] for i in range(3)]
-
-    def _tau_knee(self, q, f, mo, pt):
-        """τ_Mus on the knee = −(τ_G + τ_Ext) from Pinocchio: ``computeGeneralizedGravity``,
-        the foot's joint Jacobian, and the knee column of S from the constraint Jacobians."""
+        w = self._w
+        w[0:3], w[3:6], w[6:9] = f, mo, pt
+        K_ = self._K
+        ch = self._chain
+        y, q, feat, lig = ch.y, ch.q, self._feat, self._lig
+        st = K_.front(lm, w, ch.P, ch.iq, q, y, self._ia, self._ib, self._ref, self.checker.tolerance_m, self._gint,
+                      self._gfloat, self._gdeltas, self._gvalues, self._gmus, feat, lig)
+        if st != 0:
+            return _nan_estimate(time_s, _FRONT_STATUS[st], n, None if st in (2, 3, 4, 5) else y.copy())
         model, data = self.model, self.data
         pm, pd = model.pin_model, data.pin_data
-        kv = self._kv
         g = pin.computeGeneralizedGravity(pm, pd, q)
         pin.computeJointJacobians(pm, pd, q)
-        A = self._A
-        for c, cd, sl, ix in self._cons:
-            c.calc(pm, pd, cd)
-            A[sl] = c.jacobian(pm, pd, cd)[ix]
-        sk = np.linalg.solve(A, self._rhs)
-        J = pin.getJointJacobian(pm, pd, self._foot_joint, pin.LOCAL)
-        oMi = pd.oMi[self._foot_joint]
-        R = oMi.rotation
-        m_o = mo + _cross3(pt - oMi.translation, f)
-        tq_ext = J[:3, kv].T @ (R.T @ f) + J[3:, kv].T @ (R.T @ m_o)
-        tau = float(sk @ g[kv]) - float(sk @ tq_ext)
-        oMt = pd.oMi[self._tib_joint]
-        Rt_ = oMt.rotation @ self._tib_place.rotation
-        world_R_c = Rt_ @ self._refR.T
-        world_o_c = oMt.translation + oMt.rotation @ self._tib_place.translation - world_R_c @ self._refp
-        return tau, world_R_c, world_o_c
-
-    def _finish(self, time_s, y, tau, lk, world_R_c, world_o_c, f, mo, pt) -> Estimate:
-        n = self.n_muscles
-        ep, en = epsilon(lk.coefficients_m, self.areas)
-        eps = ep if tau >= 0 else en
-        if not np.any(eps != 0) and abs(tau) > 0:
-            return _nan_estimate(time_s, "no_muscle_for_moment", n, y)
-        F = eps * tau
-        kf = self._knee_fbd(y[3], F, lk, world_R_c, world_o_c, f, mo, pt)
-        status = "ok" if kf.admissible else "no_tension_only_solution"
-        return Estimate(time_s, status, y, float(tau), F, kf.acl_n, kf.pcl_n, kf.contact_n, kf.patellar_ligament_n,
-                        kf.resultant_n, kf.moment_residual_nm)
-
-    def _knee_fbd(self, phi, F, lk, world_R_c, world_o_c, f, mo, pt, inertial=None) -> KneeForces:
-        # known loads on tibia + foot in the coupler frame, moment about the coupler origin
-        Rt = world_R_c.T
-        t_pl = -float(F @ lk.patella_moment_m) / lk.ligament_patella_moment_m
-        force = F @ lk.unit_force + t_pl * lk.ligament_force
-        moment = F @ lk.unit_moment_m + t_pl * lk.ligament_moment_m
-        # external wrench
-        fe = Rt @ f
-        force = force + fe
-        moment = moment + Rt @ mo + np.cross(Rt @ (pt - world_o_c), fe)
-        # gravity of tibia and foot (coupler frame CoM positions from the model kinematics)
-        for w_c, p_c in self._gravity_loads(world_R_c, world_o_c):
-            force = force + w_c
-            moment = moment + np.cross(p_c, w_c)
-        geom = knee_geometry(self.model.subject, phi)
-        return solve_knee(geom, force, moment, t_pl)
-
-    def _gravity_loads(self, world_R_c, world_o_c):
-        pd = self.data.pin_data
-        pm = self.model.pin_model
-        out = []
-        Rt = world_R_c.T
-        for seg in ("tibia", "foot"):
-            m, com = self._masses[seg]
-            fid = self.model.frame_id[seg]
-            oMf = pd.oMi[pm.frames[fid].parentJoint] * pm.frames[fid].placement
-            c_w = oMf.act(com)
-            out.append((Rt @ (m * GRAVITY), Rt @ (c_w - world_o_c)))
-        return out
+        Js = []
+        for c, cd in zip(model.closures, data.constraint_data):
+            c.constraint.calc(pm, pd, cd)
+            Js.append(c.constraint.jacobian(pm, pd, cd))
+        Jf = pin.getJointJacobian(pm, pd, self._foot_joint, pin.LOCAL)
+        out, F = self._out, self._F
+        K_.finish(g, Js[0], self._rows[0], Js[1], self._rows[1], self._kv64, Jf, pd.oMi[self._foot_joint].homogeneous,
+                  pd.oMi[self._tib_joint].homogeneous, w, y, feat, lig, self.areas, ch.P, self._Q, F, out)
+        st = int(out[11])
+        if st == 2:
+            return _nan_estimate(time_s, "no_muscle_for_moment", n, y.copy())
+        return Estimate(time_s, "ok" if st == 0 else "no_tension_only_solution", y.copy(), float(out[0]), F.copy(),
+                        float(out[1]), float(out[2]), float(out[3]), float(out[4]), out[5:8].copy(), float(out[8]),
+                        q.copy())
 
     # ---------------------------------------------------------------------------------
     def run(self, trial) -> TrialEstimate:
@@ -633,7 +627,8 @@ def run_fdm(
     muscle_set,
     trial,
     *,
-    window: int = 11,
+    window: int | None = None,
+    window_s: float = 0.25,
     inertia: bool = True,
     coordinates: tuple[str, ...] = ("knee_flexion",),
 ) -> TrialEstimate:
@@ -641,8 +636,13 @@ def run_fdm(
 
     Parameters
     ----------
-    window : int
-        Local cubic fit window (samples, odd) for velocities and accelerations.
+    window : int, optional
+        Local cubic fit window (samples, odd) for velocities and accelerations; by default
+        the odd number of samples closest to ``window_s``.
+    window_s : float
+        Window length in seconds when ``window`` is not given (0.25 s: long enough that
+        1 mm of marker noise does not swamp the accelerations of slow exercises, short
+        against a 4 s squat cycle).
     inertia : bool
         Include τ_I and the segments' inertial forces (False: the quasi-static problem
         solved with exact moment arms — equal to the SGM up to table interpolation).
@@ -664,6 +664,8 @@ def run_fdm(
     kin = coordinates_from_landmarks(model, lm)
     y = kin.y
     rate = trial.rate_hz
+    if window is None:
+        window = max(5, int(round(window_s * rate)) | 1)
     if inertia:
         fit = local_cubic_fit(y, rate, window=window)
         yd, ydd = fit.velocity, fit.acceleration

@@ -47,6 +47,9 @@ __all__ = [
 JOINT_COORDINATES = ("hip_flexion", "hip_adduction", "hip_rotation", "knee_flexion", "ankle_flexion")
 _HIP = ("hip_flexion", "hip_adduction", "hip_rotation")
 TABLE_FORMAT = "lowlimb-tables"
+#: A coordinate within this distance of the workspace's edge (rad) counts as on the edge —
+#: far below marker precision, far above float32 round-off of a C3D file (~1e-7 rad).
+EDGE_TOL_RAD = 1e-6
 TABLE_VERSION = 1
 #: Per muscle and grid point: C, unit force (3), unit moment (3), patella hinge moment.
 N_MUSCLE_FEATURES = 8
@@ -80,12 +83,13 @@ class Workspace:
     @classmethod
     def default(cls) -> "Workspace":
         """Squats and seated robot exercises: hip flexion −10–120°, adduction and rotation
-        ±15°, knee 0–120° every 2.5°, ankle −30–40°."""
+        ±15°, knee −5–120° every 2.5° (standing knees read a few degrees of
+        hyperextension through marker noise), ankle −30–40°."""
         return cls.from_degrees(
             hip_flexion=(-10.0, 120.0, 10.0),
             hip_adduction=(-15.0, 15.0, 7.5),
             hip_rotation=(-15.0, 15.0, 7.5),
-            knee_flexion=(0.0, 120.0, 2.5),
+            knee_flexion=(-5.0, 120.0, 2.5),
             ankle_flexion=(-30.0, 40.0, 5.0),
         )
 
@@ -194,8 +198,10 @@ class CoefficientTables:
     @staticmethod
     def _interp(g: _Group, y: np.ndarray):
         u = (y[g.y_index] - g.start) / g.step
-        if np.any(u < -1e-9) or np.any(u > g.n - 1 + 1e-9):
+        tol = EDGE_TOL_RAD / g.step
+        if not (np.all(u >= -tol) and np.all(u <= g.n - 1 + tol)):
             return None
+        u = np.clip(u, 0.0, g.n - 1)
         i = np.minimum(np.maximum(np.floor(u).astype(int), 0), np.maximum(g.n - 2, 0))
         w = u - i
         flat = np.minimum(i + g.offsets, g.n - 1) @ g.strides  # a one-node axis: weight 0 on the clamp
@@ -205,7 +211,9 @@ class CoefficientTables:
     @staticmethod
     def _interp_batch(g: _Group, Y: np.ndarray):
         u = (Y[:, g.y_index] - g.start) / g.step
-        ok = np.all((u >= -1e-9) & (u <= g.n - 1 + 1e-9), axis=1)
+        tol = EDGE_TOL_RAD / g.step
+        ok = np.all((u >= -tol) & (u <= g.n - 1 + tol), axis=1)
+        u = np.clip(np.nan_to_num(u), 0.0, g.n - 1)
         i = np.minimum(np.maximum(np.floor(u).astype(int), 0), np.maximum(g.n - 2, 0))
         w = u - i
         flat = np.minimum(i[:, None, :] + g.offsets[None], g.n - 1) @ g.strides  # (nf, 2^d)
@@ -228,7 +236,7 @@ class CoefficientTables:
             groups.append((
                 [int(i) for i in g.y_index], [float(x) for x in g.start], [float(x) for x in g.step],
                 [max(int(x) - 2, 0) for x in g.n], [int(x) for x in g.strides], np.array(deltas, dtype=np.intp),
-                g.values, g.muscles, g.n_features, [float(x) - 1 + 1e-9 for x in g.n],
+                g.values, g.muscles, g.n_features, [float(n_) - 1 + EDGE_TOL_RAD / float(s_) for n_, s_ in zip(g.n, g.step)],
             ))
         object.__setattr__(self, "_fast", groups)
         object.__setattr__(self, "_feat", np.empty((self.n_muscles, N_MUSCLE_FEATURES)))
@@ -246,9 +254,10 @@ class CoefficientTables:
             wc = [1.0]
             for j, k in enumerate(yi):
                 u = (y[k] - start[j]) / step[j]
-                if u < -1e-9 or u > umax[j]:
+                if not (-EDGE_TOL_RAD / step[j] <= u <= umax[j]):
                     feat.fill(np.nan)
                     return feat, None, False
+                u = min(max(u, 0.0), umax[j] - EDGE_TOL_RAD / step[j])
                 i = int(u)
                 if i > nmax[j]:
                     i = nmax[j]

@@ -160,8 +160,6 @@ def test_npz_and_c3d_give_the_same_numbers(sgm_outputs, squat):
     assert (np.abs(squat.y[lost, 3]) <= 1e-6).all()
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: tables' inside-workspace test allows only 1e-9 grid steps (~1e-10 rad): "
-                   "a squat starting at 0° read from float32 C3D (knee −6e-8 rad) is rejected as outside_workspace")
 def test_c3d_door_keeps_every_frame_of_a_squat_from_full_extension(sgm_outputs):
     _, _, s1 = _read_csv(sgm_outputs["npz"][1])
     _, _, s2 = _read_csv(sgm_outputs["c3d"][1])

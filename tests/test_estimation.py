@@ -68,6 +68,20 @@ ICC_MIN, SEM_MAX_N = 0.99, 1.5  # the paper's Table 2 claims
 # --------------------------------------------------------------------------------------
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _single_threaded_blas():
+    """run_fdm solves one 18-variable SLSQP per frame: multi-threaded BLAS is pure overhead
+    there, and on a loaded machine it slows the FDM ~5× (measured 1.5 ms instead of 15 µs
+    per SLSQP call).  threadpoolctl is optional; without it the tests only run slower."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover
+        yield
+        return
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
 @pytest.fixture(scope="module")
 def muscles(floating_model):
     return MU.build_muscles(floating_model.subject, "paper18")
@@ -185,6 +199,17 @@ def test_sgm_tau_is_the_quasi_static_truth(sims, stepped, ran, which):
     assert wrong_sign > 100 * TRUTH_REL_TOL
 
 
+@pytest.mark.parametrize("which", ["squat", "robot"])
+def test_step_carries_the_true_closed_configuration(sims, stepped, which):
+    sim = sims[which]
+    for e, q_true in zip(stepped[which], sim.q):
+        q = np.array(e.q)
+        sign = 1.0 if q[3:7] @ q_true[3:7] >= 0 else -1.0  # q and −q: one orientation
+        assert np.abs(q[:3] - q_true[:3]).max() <= 1e-12
+        assert np.abs(sign * q[3:7] - q_true[3:7]).max() <= 1e-12
+        assert np.abs(q[7:] - q_true[7:]).max() <= 1e-10  # analytic vs Newton-polished closure
+
+
 def test_fdm_without_inertia_equals_sgm_tau(stepped, ran, fdm_quasi_static):
     tau_fdm = fdm_quasi_static.tau_knee_nm
     scale = np.abs(tau_fdm).max()
@@ -236,11 +261,13 @@ def test_sgm_forces_differ_from_fdm_only_by_interpolation_error(floating_model, 
 
 
 def test_fdm_inertia_converges_to_truth_as_dt_squared(floating_model, muscles, sims, fdm_squats):
-    """The cubic fit's acceleration error is O(Δt²): doubling the rate quarters τ_I's error."""
+    """The cubic fit's acceleration error is O(Δt²) at a fixed number of samples per window:
+    doubling the rate quarters τ_I's error (window = 11 samples at both rates)."""
     coarse_sim = sims["squat"]
     fine_sim = SIM.squat(floating_model, load_kg=6.0, cycles=1, period_s=4.0, rate_hz=2 * RATE_HZ)
-    fine = E.run_fdm(floating_model, muscles, fine_sim.trial)
-    err_coarse = np.abs(fdm_squats[6.0].tau_inertia_nm - coarse_sim.tau_inertia_nm).max()
+    fine = E.run_fdm(floating_model, muscles, fine_sim.trial, window=11)
+    coarse = E.run_fdm(floating_model, muscles, coarse_sim.trial, window=11)
+    err_coarse = np.abs(coarse.tau_inertia_nm - coarse_sim.tau_inertia_nm).max()
     err_fine = np.abs(fine.tau_inertia_nm - fine_sim.tau_inertia_nm).max()
     ti_max = np.abs(coarse_sim.tau_inertia_nm).max()
     print(f"\nFDM τ_I vs truth: max error {err_coarse:.2e} N·m at 50 Hz, {err_fine:.2e} at 100 Hz "
@@ -248,7 +275,7 @@ def test_fdm_inertia_converges_to_truth_as_dt_squared(floating_model, muscles, s
     assert 3.0 <= err_coarse / err_fine <= 5.0
     assert err_coarse <= 0.05 * ti_max
     # and τ_Mus itself, whose only estimated part is τ_I
-    assert np.abs(fdm_squats[6.0].tau_knee_nm - coarse_sim.tau_knee_nm).max() <= 0.05 * ti_max
+    assert np.abs(coarse.tau_knee_nm - coarse_sim.tau_knee_nm).max() <= 0.05 * ti_max
 
 
 # --------------------------------------------------------------------------------------
@@ -403,9 +430,11 @@ def _assert_no_disguised_nan(e):
     vals = [np.atleast_1d(np.asarray(getattr(e, k), float)) for k in _NUMERIC]
     if e.status == "ok":
         assert all(np.isfinite(v).all() for v in vals) and np.isfinite(e.y).all()
+        assert e.q is not None and np.isfinite(e.q).all()
     elif e.status != "no_tension_only_solution":
         # nothing could be estimated: every estimated quantity is NaN, not a stale number
         assert all(np.isnan(v).all() for v in vals)
+        assert e.q is None
 
 
 def test_step_reports_bad_data_by_status(floating_model, est, sims):
@@ -455,8 +484,12 @@ def test_knee_anywhere_on_the_circle_never_raises(floating_model, est, sims):
 def test_closure_failure_is_reported(floating_model, muscles, tables, sims, monkeypatch):
     """When the chain cannot assemble (forced here: the generic knee always can) the step
     reports closure_failed with the measured coordinates and no estimate."""
+    from lowlimb import _rtkernels as K_
+
     est = E.Estimator(floating_model, muscles, tables)
-    monkeypatch.setattr(est._chain, "_closure", lambda phi: None)
+    P = est._chain.P.copy()
+    P[K_._P_LA2] = 0.0  # a zero-length ACL: the four-bar's circles never intersect
+    monkeypatch.setattr(est._chain, "P", P)
     tr = sims["squat"].trial
     e = est.step(tr.landmarks_m[FRAME], tr.force_n[FRAME], tr.moment_nm[FRAME], tr.point_m[FRAME])
     assert e.status == "closure_failed"
@@ -537,26 +570,21 @@ def test_quasi_static_index_scales_with_acceleration_and_flags_fast_squats(float
     assert math.isnan(E.quasi_static_index(sims["squat"].trial.slice(0, 9)))
 
 
-# --------------------------------------------------------------------------------------
-# Bugs (see the report): strict xfails
-# --------------------------------------------------------------------------------------
-
-
-@pytest.mark.xfail(strict=True, reason="BUG: Estimator.step checks only the concatenated wrench's size (9), so "
-                   "force (4,) + moment (2,) + point (3,) is accepted and its components misassigned")
 def test_step_rejects_wrench_components_of_wrong_shape(est, sims):
+    """Each component must be (3,): force (4,) + moment (2,) + point (3,) also has 9 numbers
+    in all, and must not be split into a misassigned wrench."""
     tr = sims["squat"].trial
     f, mo, pt = tr.force_n[FRAME], tr.moment_nm[FRAME], tr.point_m[FRAME]
     e = est.step(tr.landmarks_m[FRAME], np.r_[f, 0.0], mo[:2], pt)
     assert e.status == "bad_wrench"
+    _assert_no_disguised_nan(e)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: Estimator.step converts landmarks and wrench in one try block, so "
-                   "non-numeric landmarks are reported as bad_wrench")
-def test_step_reports_non_numeric_landmarks_as_landmark_problem(est, sims):
+def test_step_reports_non_numeric_landmarks_as_a_landmark_problem(est, sims):
     tr = sims["squat"].trial
     e = est.step([["x"] * 3] * len(LANDMARKS), tr.force_n[FRAME], tr.moment_nm[FRAME], tr.point_m[FRAME])
     assert e.status == "missing_landmarks"
+    _assert_no_disguised_nan(e)
 
 
 # --------------------------------------------------------------------------------------

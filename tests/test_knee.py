@@ -9,7 +9,7 @@ Oracles:
   (≤ 1e-9 N on loads of kN);
 * the ICR against ``lowlimb.fourbar.icr`` (an independent formula), mapped into the
   coupler frame;
-* the scalar real-time solver ``realtime.knee_solve_fast`` against ``solve_knee``;
+* the compiled real-time solver ``_rtkernels.knee_solve`` against ``solve_knee``;
 * the ICR moment balance over whole trials: about the ICR the unknown cruciate and
   contact forces have no moment (all pass through it), so the known loads' moment must
   reproduce τ_Mus (eq. 11).  In the FDM (exact geometry) the residual is what the free
@@ -40,7 +40,7 @@ from lowlimb import model as M
 from lowlimb import muscles as MU
 from lowlimb import simulate as SIM
 from lowlimb import tables as T
-from lowlimb.realtime import FastChain, knee_solve_fast
+from lowlimb.realtime import FastChain
 from lowlimb.urdf import ROD_MASS_KG
 
 DEG = math.pi / 180.0
@@ -61,6 +61,20 @@ def _workspace(step_deg):
 # --------------------------------------------------------------------------------------
 # Fixtures
 # --------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _single_threaded_blas():
+    """run_fdm solves one 18-variable SLSQP per frame: multi-threaded BLAS is pure overhead
+    there, and on a loaded machine it slows the FDM ~5× (measured 1.5 ms instead of 15 µs
+    per SLSQP call).  threadpoolctl is optional; without it the tests only run slower."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover
+        yield
+        return
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -177,11 +191,15 @@ def test_knee_geometry_icr_is_the_fourbar_icr(generic_subject, phi):
 @given(phi=st.floats(0.0, 120 * DEG), force=st.lists(st.floats(-3000.0, 3000.0), min_size=3, max_size=3),
        moment=st.lists(st.floats(-100.0, 100.0), min_size=3, max_size=3))
 def test_fast_knee_solver_equals_solve_knee(floating_model, phi, force, moment):
-    chain = FastChain(floating_model)
+    from lowlimb import _rtkernels as K_
+
+    est_q = np.zeros(K_.Q_SIZE)
     geom = K.knee_geometry(floating_model.subject, phi)
+    est_q[K_._Q_NORMAL:K_._Q_NORMAL + 2] = geom.normal
+    chain = FastChain(floating_model)
     kf = K.solve_knee(geom, np.array(force), np.array(moment), 0.0)
-    acl, pcl, contact, m_icr, ok = knee_solve_fast(chain, phi, chain._coupler(phi), force, moment,
-                                                   tuple(geom.normal))
+    acl, pcl, contact, m_icr, st = K_.knee_solve(chain.P, est_q, phi, np.array(force, float), np.array(moment, float))
+    ok = st == 0
     scale = max(1.0, float(np.abs(force).max()))
     assert ok == kf.admissible
     for a, b in ((acl, kf.acl_n), (pcl, kf.pcl_n), (contact, kf.contact_n)):

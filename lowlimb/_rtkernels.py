@@ -1,0 +1,598 @@
+"""Compiled kernels of the real-time step (numba).
+
+The per-frame chain — landmarks → anatomical frames → coordinates → the knee loops closed →
+table lookup → knee generalized force from Pinocchio's arrays → eq. 9–10 → the tibia
+free-body diagram — is a few hundred floating-point operations on 3-vectors.  In Python
+each operation costs ~0.1 µs of interpreter overhead, so the chain alone took ~250 µs;
+compiled it takes ~2 µs.  These functions compute exactly what :mod:`lowlimb.kinematics`,
+:mod:`lowlimb.realtime`, :mod:`lowlimb.tables` and :mod:`lowlimb.knee` compute (tests
+compare them to 1e-12); nothing here is a different model.  Pinocchio's algorithms are
+called by the estimator between the kernels.
+
+Constants are packed by :func:`lowlimb.estimation.Estimator` into flat float arrays whose
+layout is given by the ``_P_*`` offsets below.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+# --- layout of the chain constants P -------------------------------------------------
+_P_SIDE = 0
+_P_HJC = 1  # 3
+_P_OFF_PEL_R = 4  # 9 (row-major)
+_P_OFF_PEL_P = 13  # 3
+_P_OFF_FEM_R = 16
+_P_OFF_TIB_R = 25
+_P_OFF_FOOT_R = 34
+_P_K = 43  # 9
+_P_KP = 52  # 3
+_P_REF_R = 55  # 9
+_P_REF_P = 64  # 3
+_P_F0 = 67  # 9
+_P_ALOC = 76  # 3
+_P_AF = 79  # 2
+_P_PF = 81
+_P_AT = 83
+_P_PT = 85
+_P_LA2 = 87
+_P_LP2 = 88
+_P_UA0 = 89  # 2
+_P_UP0 = 91  # 2
+_P_BRANCH = 93
+_P_CPAR = 94  # 3
+_P_RPERP = 97  # 3
+_P_W = 100  # 3
+_P_RR = 103
+_P_L2 = 104
+_P_LIGT = 105  # 3
+_P_PATBR = 108
+_P_LIGR = 109  # 9
+P_SIZE = 118
+
+# --- layout of the free-body constants Q ---------------------------------------------
+_Q_MT = 0
+_Q_MF = 1
+_Q_TIBCOM = 2  # 3 (coupler frame)
+_Q_COMREL = 5  # 3 (tibia frame, reference foot orientation)
+_Q_ANKAX = 8  # 3
+_Q_AJC = 11  # 3
+_Q_REFR = 14  # 9
+_Q_REFP = 23  # 3
+_Q_NORMAL = 26  # 2
+_Q_G = 28  # 3 gravity (world)
+_Q_TIBPLACE_R = 31  # 9 tibia frame in its joint frame
+_Q_TIBPLACE_P = 40  # 3
+Q_SIZE = 43
+
+
+@njit(cache=True, error_model="numpy")
+def _frame(px, py, pz, sx, sy, sz, order, out):
+    """frame_from_axes(primary, secondary, order) into out (3, 3) (columns)."""
+    n = math.sqrt(px * px + py * py + pz * pz)
+    ix, iy, iz = px / n, py / n, pz / n
+    d = sx * ix + sy * iy + sz * iz
+    jx, jy, jz = sx - d * ix, sy - d * iy, sz - d * iz
+    n = math.sqrt(jx * jx + jy * jy + jz * jz)
+    jx, jy, jz = jx / n, jy / n, jz / n
+    # cross products
+    if order == 0:  # "zx": z = i, x = j, y = z × x
+        kx, ky, kz = iy * jz - iz * jy, iz * jx - ix * jz, ix * jy - iy * jx
+        out[0, 0], out[1, 0], out[2, 0] = jx, jy, jz
+        out[0, 1], out[1, 1], out[2, 1] = kx, ky, kz
+        out[0, 2], out[1, 2], out[2, 2] = ix, iy, iz
+    elif order == 1:  # "yz": y = i, z = j, x = y × z
+        kx, ky, kz = iy * jz - iz * jy, iz * jx - ix * jz, ix * jy - iy * jx
+        out[0, 0], out[1, 0], out[2, 0] = kx, ky, kz
+        out[0, 1], out[1, 1], out[2, 1] = ix, iy, iz
+        out[0, 2], out[1, 2], out[2, 2] = jx, jy, jz
+    else:  # "xz": x = i, z = j, y = z × x
+        kx, ky, kz = jy * iz - jz * iy, jz * ix - jx * iz, jx * iy - jy * ix
+        out[0, 0], out[1, 0], out[2, 0] = ix, iy, iz
+        out[0, 1], out[1, 1], out[2, 1] = kx, ky, kz
+        out[0, 2], out[1, 2], out[2, 2] = jx, jy, jz
+
+
+@njit(cache=True, error_model="numpy")
+def _matmul(A, B, out):
+    for i in range(3):
+        for j in range(3):
+            out[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+
+
+@njit(cache=True, error_model="numpy")
+def _m3(P, k):
+    M = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            M[i, j] = P[k + 3 * i + j]
+    return M
+
+
+@njit(cache=True, error_model="numpy")
+def _coupler(P, phi):
+    """Coupler origin p(φ) in K; ok False where the four-bar cannot assemble."""
+    c, s = math.cos(phi), math.sin(phi)
+    atx, aty, ptx, pty = P[_P_AT], P[_P_AT + 1], P[_P_PT], P[_P_PT + 1]
+    c1x = P[_P_AF] - (c * atx - s * aty)
+    c1y = P[_P_AF + 1] - (s * atx + c * aty)
+    c2x = P[_P_PF] - (c * ptx - s * pty)
+    c2y = P[_P_PF + 1] - (s * ptx + c * pty)
+    dx, dy = c2x - c1x, c2y - c1y
+    D2 = dx * dx + dy * dy
+    D = math.sqrt(D2)
+    a = (P[_P_LA2] - P[_P_LP2] + D2) / (2.0 * D)
+    h2 = P[_P_LA2] - a * a
+    if h2 < 0.0:
+        return 0.0, 0.0, False
+    h = math.sqrt(h2) * P[_P_BRANCH]
+    return c1x + (a * dx - h * dy) / D, c1y + (a * dy + h * dx) / D, True
+
+
+@njit(cache=True, error_model="numpy")
+def chain(lm, P, iq, floating, q, y):
+    """Landmarks (16, 3) → y (5,) and the closed q (nq,).  Returns 0 if ok, 1 if the knee
+    cannot assemble at the measured flexion, 2 if the landmarks are degenerate."""
+    s = P[_P_SIDE]
+    pel = np.empty((3, 3))
+    fem = np.empty((3, 3))
+    tib = np.empty((3, 3))
+    foot = np.empty((3, 3))
+    ma = 0.5 * (lm[0] + lm[1])
+    mp = 0.5 * (lm[2] + lm[3])
+    _frame(s * (lm[0, 0] - lm[1, 0]), s * (lm[0, 1] - lm[1, 1]), s * (lm[0, 2] - lm[1, 2]),
+           ma[0] - mp[0], ma[1] - mp[1], ma[2] - mp[2], 0, pel)
+    hjc = np.empty(3)
+    for i in range(3):
+        hjc[i] = pel[i, 0] * P[_P_HJC] + pel[i, 1] * P[_P_HJC + 1] + pel[i, 2] * P[_P_HJC + 2] + ma[i]
+    mfe = 0.5 * (lm[4] + lm[5])
+    _frame(hjc[0] - mfe[0], hjc[1] - mfe[1], hjc[2] - mfe[2],
+           s * (lm[4, 0] - lm[5, 0]), s * (lm[4, 1] - lm[5, 1]), s * (lm[4, 2] - lm[5, 2]), 1, fem)
+    mte = 0.5 * (lm[6] + lm[7])
+    mml = 0.5 * (lm[10] + lm[11])
+    _frame(mte[0] - mml[0], mte[1] - mml[1], mte[2] - mml[2],
+           s * (lm[6, 0] - lm[7, 0]), s * (lm[6, 1] - lm[7, 1]), s * (lm[6, 2] - lm[7, 2]), 1, tib)
+    _frame(lm[14, 0] - lm[12, 0], lm[14, 1] - lm[12, 1], lm[14, 2] - lm[12, 2],
+           s * (lm[15, 0] - lm[13, 0]), s * (lm[15, 1] - lm[13, 1]), s * (lm[15, 2] - lm[13, 2]), 2, foot)
+    # model segment frames = landmark frames · offsets
+    pelR = np.empty((3, 3))
+    _matmul(pel, _m3(P, _P_OFF_PEL_R), pelR)
+    pelp = np.empty(3)
+    for i in range(3):
+        pelp[i] = ma[i] + pel[i, 0] * P[_P_OFF_PEL_P] + pel[i, 1] * P[_P_OFF_PEL_P + 1] + pel[i, 2] * P[_P_OFF_PEL_P + 2]
+    femR = np.empty((3, 3))
+    tibR = np.empty((3, 3))
+    footR = np.empty((3, 3))
+    _matmul(fem, _m3(P, _P_OFF_FEM_R), femR)
+    _matmul(tib, _m3(P, _P_OFF_TIB_R), tibR)
+    _matmul(foot, _m3(P, _P_OFF_FOOT_R), footR)
+    # hip: pelvis_R_femur = Rz Rx Ry
+    R = pelR.T @ femR
+    beta = math.asin(max(-1.0, min(1.0, R[2, 1])))
+    alpha = math.atan2(-R[0, 1], R[1, 1])
+    gamma = math.atan2(-R[2, 0], R[2, 2])
+    # knee: Kᵀ femur_R_tibia refᵀ = Rz(φ)
+    A = femR @ _m3(P, _P_K)
+    B = tibR @ _m3(P, _P_REF_R).T
+    m00 = A[0, 0] * B[0, 0] + A[1, 0] * B[1, 0] + A[2, 0] * B[2, 0]
+    m01 = A[0, 0] * B[0, 1] + A[1, 0] * B[1, 1] + A[2, 0] * B[2, 1]
+    m10 = A[0, 1] * B[0, 0] + A[1, 1] * B[1, 0] + A[2, 1] * B[2, 0]
+    m11 = A[0, 1] * B[0, 1] + A[1, 1] * B[1, 1] + A[2, 1] * B[2, 1]
+    phi = math.atan2(m10 - m01, m00 + m11)
+    # ankle
+    Q = (tibR @ _m3(P, _P_F0)).T @ footR
+    a0, a1, a2 = P[_P_ALOC], P[_P_ALOC + 1], P[_P_ALOC + 2]
+    wa = (Q[2, 1] - Q[1, 2]) * a0 + (Q[0, 2] - Q[2, 0]) * a1 + (Q[1, 0] - Q[0, 1]) * a2
+    tr = Q[0, 0] + Q[1, 1] + Q[2, 2]
+    aQa = 0.0
+    av = np.array([a0, a1, a2])
+    for i in range(3):
+        for j in range(3):
+            aQa += av[i] * Q[i, j] * av[j]
+    theta = math.atan2(wa, tr - aQa)
+    y[0], y[1], y[2], y[3], y[4] = alpha, s * beta, s * gamma, phi, theta
+    for i in range(5):
+        if not math.isfinite(y[i]):
+            return 2  # degenerate landmark geometry (coincident points)
+    # closure of the knee loops
+    if closure(P, phi, iq, q) != 0:
+        return 1
+    q[iq[0]] = y[0]
+    q[iq[1]] = y[1]
+    q[iq[2]] = y[2]
+    q[iq[3]] = y[4]
+    if floating:
+        q[0], q[1], q[2] = pelp[0], pelp[1], pelp[2]
+        _quat(pelR, q)
+    return 0
+
+
+@njit(cache=True, error_model="numpy")
+def _quat(R, q):
+    tr = R[0, 0] + R[1, 1] + R[2, 2]
+    if tr > 0.0:
+        s = math.sqrt(tr + 1.0) * 2.0
+        q[3], q[4], q[5], q[6] = (R[2, 1] - R[1, 2]) / s, (R[0, 2] - R[2, 0]) / s, (R[1, 0] - R[0, 1]) / s, 0.25 * s
+    elif R[0, 0] > R[1, 1] and R[0, 0] > R[2, 2]:
+        s = math.sqrt(1.0 + R[0, 0] - R[1, 1] - R[2, 2]) * 2.0
+        q[3], q[4], q[5], q[6] = 0.25 * s, (R[0, 1] + R[1, 0]) / s, (R[0, 2] + R[2, 0]) / s, (R[2, 1] - R[1, 2]) / s
+    elif R[1, 1] > R[2, 2]:
+        s = math.sqrt(1.0 + R[1, 1] - R[0, 0] - R[2, 2]) * 2.0
+        q[3], q[4], q[5], q[6] = (R[0, 1] + R[1, 0]) / s, 0.25 * s, (R[1, 2] + R[2, 1]) / s, (R[0, 2] - R[2, 0]) / s
+    else:
+        s = math.sqrt(1.0 + R[2, 2] - R[0, 0] - R[1, 1]) * 2.0
+        q[3], q[4], q[5], q[6] = (R[0, 2] + R[2, 0]) / s, (R[1, 2] + R[2, 1]) / s, 0.25 * s, (R[1, 0] - R[0, 1]) / s
+
+
+@njit(cache=True, error_model="numpy")
+def closure(P, phi, iq, q):
+    """The knee loops at φ into q (iq[4..9]: acl_femur, acl_tibia, pcl_femur, patella,
+    swing1, swing2).  Returns 0 if ok, 1 if it cannot assemble."""
+    px, py, ok = _coupler(P, phi)
+    if not ok:
+        return 1
+    c, s = math.cos(phi), math.sin(phi)
+    atx, aty, ptx, pty = P[_P_AT], P[_P_AT + 1], P[_P_PT], P[_P_PT + 1]
+    uax = px + c * atx - s * aty - P[_P_AF]
+    uay = py + s * atx + c * aty - P[_P_AF + 1]
+    upx = px + c * ptx - s * pty - P[_P_PF]
+    upy = py + s * ptx + c * pty - P[_P_PF + 1]
+    u0x, u0y = P[_P_UA0], P[_P_UA0 + 1]
+    v0x, v0y = P[_P_UP0], P[_P_UP0 + 1]
+    th_a = math.atan2(u0x * uay - u0y * uax, u0x * uax + u0y * uay)
+    th_p = math.atan2(v0x * upy - v0y * upx, v0x * upx + v0y * upy)
+    q[iq[4]] = th_a
+    q[iq[5]] = phi - th_a
+    q[iq[6]] = th_p
+    # tibia in the femur: K (Rz(φ) ref, Rz(φ) ref_p + p)
+    Rz = np.zeros((3, 3))
+    Rz[0, 0], Rz[0, 1], Rz[1, 0], Rz[1, 1], Rz[2, 2] = c, -s, s, c, 1.0
+    K = _m3(P, _P_K)
+    R_ft = K @ (Rz @ _m3(P, _P_REF_R))
+    rp = np.array([P[_P_REF_P], P[_P_REF_P + 1], P[_P_REF_P + 2]])
+    pk = Rz @ rp
+    pk[0] += px
+    pk[1] += py
+    p_ft = K @ pk
+    for i in range(3):
+        p_ft[i] += P[_P_KP + i]
+    lt = np.array([P[_P_LIGT], P[_P_LIGT + 1], P[_P_LIGT + 2]])
+    tt = R_ft @ lt + p_ft
+    d = np.empty(3)
+    rpp = np.empty(3)
+    w = np.empty(3)
+    cp = np.empty(3)
+    for i in range(3):
+        cp[i] = P[_P_CPAR + i]
+        rpp[i] = P[_P_RPERP + i]
+        w[i] = P[_P_W + i]
+        d[i] = cp[i] - tt[i]
+    A = 2.0 * (d[0] * rpp[0] + d[1] * rpp[1] + d[2] * rpp[2])
+    B = 2.0 * (d[0] * w[0] + d[1] * w[1] + d[2] * w[2])
+    C = P[_P_L2] - (d[0] * d[0] + d[1] * d[1] + d[2] * d[2]) - P[_P_RR]
+    rho = math.sqrt(A * A + B * B)
+    if rho < 1e-15 or abs(C) > rho:
+        return 1
+    th = math.atan2(B, A) + P[_P_PATBR] * math.acos(C / rho)
+    th = math.atan2(math.sin(th), math.cos(th))
+    q[iq[7]] = th
+    ct, st = math.cos(th), math.sin(th)
+    apex = cp + ct * rpp + st * w
+    dt = R_ft.T @ (apex - p_ft) - lt
+    dl = _m3(P, _P_LIGR).T @ dt
+    n = math.sqrt(dl[0] * dl[0] + dl[1] * dl[1] + dl[2] * dl[2])
+    q[iq[8]] = math.atan2(dl[1], dl[0])
+    q[iq[9]] = -math.asin(max(-1.0, min(1.0, dl[2] / n)))
+    return 0
+
+
+@njit(cache=True, error_model="numpy")
+def lookup(y, gy, gstart, gstep, gn, gstride, gndim, goff, gwidth, gdeltas, gdoff, gndelta, values, gmus, gmoff, nfeat,
+           feat, lig):
+    """Multilinear lookup of every table group.  Returns False when y is outside."""
+    ng = gndim.shape[0]
+    for g in range(ng):
+        d = gndim[g]
+        base = 0
+        wts = np.empty(d)
+        for j in range(d):
+            u = (y[gy[g, j]] - gstart[g, j]) / gstep[g, j]
+            if not (u >= -1e-9 and u <= gn[g, j] - 1 + 1e-9):  # also False for NaN
+                return False
+            i = int(math.floor(u))
+            if i > gn[g, j] - 2:
+                i = max(gn[g, j] - 2, 0)
+            if i < 0:
+                i = 0
+            base += i * gstride[g, j]
+            wts[j] = u - i
+        width = gwidth[g]
+        acc = np.zeros(width)
+        nc = gndelta[g]
+        for c in range(nc):
+            w = 1.0
+            for j in range(d):
+                bit = (c >> (d - 1 - j)) & 1
+                w *= wts[j] if bit == 1 else 1.0 - wts[j]
+            row = goff[g] + (base + gdeltas[gdoff[g] + c]) * width
+            for k in range(width):
+                acc[k] += w * values[row + k]
+        if g == ng - 1:  # the ligament group
+            for k in range(width):
+                lig[k] = acc[k]
+        else:
+            m0 = gmoff[g]
+            nm = width // nfeat
+            for i in range(nm):
+                mi = gmus[m0 + i]
+                for k in range(nfeat):
+                    feat[mi, k] = acc[i * nfeat + k]
+    return True
+
+
+# --- packed table-group metadata (one row per group) --------------------------------
+_GI_NDIM, _GI_OFF, _GI_WIDTH, _GI_DOFF, _GI_NDELTA, _GI_MOFF, _GI_Y, _GI_N, _GI_STRIDE = 0, 1, 2, 3, 4, 5, 6, 10, 14
+GI_COLS = 18
+_GF_START, _GF_STEP = 0, 4
+GF_COLS = 8
+
+
+@njit(cache=True, error_model="numpy")
+def lookup_packed(y, gint, gfloat, gdeltas, values, gmus, nfeat, feat, lig):
+    """:func:`lookup` with the group metadata packed in two arrays (fewer arguments to
+    unbox per call)."""
+    ng = gint.shape[0]
+    wts = np.empty(4)
+    for g in range(ng):
+        d = gint[g, _GI_NDIM]
+        base = 0
+        for j in range(d):
+            n = gint[g, _GI_N + j]
+            u = (y[gint[g, _GI_Y + j]] - gfloat[g, _GF_START + j]) / gfloat[g, _GF_STEP + j]
+            tol = 1e-6 / gfloat[g, _GF_STEP + j]  # lowlimb.tables.EDGE_TOL_RAD
+            if not (u >= -tol and u <= n - 1 + tol):  # also False for NaN
+                return False
+            u = min(max(u, 0.0), n - 1.0)
+            i = int(math.floor(u))
+            if i > n - 2:
+                i = max(n - 2, 0)
+            if i < 0:
+                i = 0
+            base += i * gint[g, _GI_STRIDE + j]
+            wts[j] = u - i
+        width = gint[g, _GI_WIDTH]
+        off = gint[g, _GI_OFF]
+        doff = gint[g, _GI_DOFF]
+        last = g == ng - 1
+        nm = width // nfeat
+        m0 = gint[g, _GI_MOFF]
+        if last:
+            for k in range(width):
+                lig[k] = 0.0
+        else:
+            for i in range(nm):
+                for k in range(nfeat):
+                    feat[gmus[m0 + i], k] = 0.0
+        for c in range(gint[g, _GI_NDELTA]):
+            w = 1.0
+            for j in range(d):
+                w *= wts[j] if (c >> (d - 1 - j)) & 1 else 1.0 - wts[j]
+            if w == 0.0:
+                continue
+            row = off + (base + gdeltas[doff + c]) * width
+            if last:
+                for k in range(width):
+                    lig[k] += w * values[row + k]
+            else:
+                for i in range(nm):
+                    mi = gmus[m0 + i]
+                    for k in range(nfeat):
+                        feat[mi, k] += w * values[row + i * nfeat + k]
+    return True
+
+
+@njit(cache=True, error_model="numpy")
+def front(lm, w, P, iq, q, y, ia, ib, ref, tol, gint, gfloat, gdeltas, values, gmus, feat, lig):
+    """Everything of a step before Pinocchio: input checks, landmarks → y and q, table
+    lookup.  Returns a status: 0 ok, 1 closure failed, 2 degenerate landmarks,
+    3 implausible landmarks, 4 missing landmarks, 5 bad wrench, 6 outside the workspace."""
+    for i in range(lm.shape[0]):
+        for k in range(3):
+            if not math.isfinite(lm[i, k]):
+                return 4
+    for k in range(9):
+        if not math.isfinite(w[k]):
+            return 5
+    for p in range(ia.shape[0]):
+        a, b = ia[p], ib[p]
+        dx, dy, dz = lm[a, 0] - lm[b, 0], lm[a, 1] - lm[b, 1], lm[a, 2] - lm[b, 2]
+        if abs(math.sqrt(dx * dx + dy * dy + dz * dz) - ref[p]) > tol:
+            return 3
+    st = chain(lm, P, iq, True, q, y)
+    if st != 0:
+        return st
+    if not lookup_packed(y, gint, gfloat, gdeltas, values, gmus, 8, feat, lig):
+        return 6
+    return 0
+
+
+@njit(cache=True, error_model="numpy")
+def _solve6(A, b):
+    """Gaussian elimination with partial pivoting (n ≤ 8)."""
+    n = A.shape[0]
+    M = A.copy()
+    x = b.copy()
+    for k in range(n):
+        p = k
+        for i in range(k + 1, n):
+            if abs(M[i, k]) > abs(M[p, k]):
+                p = i
+        if p != k:
+            for j in range(n):
+                M[k, j], M[p, j] = M[p, j], M[k, j]
+            x[k], x[p] = x[p], x[k]
+        for i in range(k + 1, n):
+            f = M[i, k] / M[k, k]
+            for j in range(k, n):
+                M[i, j] -= f * M[k, j]
+            x[i] -= f * x[k]
+    for k in range(n - 1, -1, -1):
+        s = x[k]
+        for j in range(k + 1, n):
+            s -= M[k, j] * x[j]
+        x[k] = s / M[k, k]
+    return x
+
+
+@njit(cache=True, error_model="numpy")
+def finish(g, J1, rows1, J2, rows2, kv, Jf, Mf, Mt, w, y, feat, lig, areas, P, Q, out_F, out):
+    """Knee τ_Mus from Pinocchio's arrays, eq. 9–10 with F ≥ 0, the knee free-body
+    diagram.  ``Mf``, ``Mt``: the foot's and tibia's joint placements as 4×4 homogeneous
+    matrices; ``w``: force, moment, point (9,).  ``out``: τ, acl, pcl, contact, patellar
+    ligament, resultant (3), moment residual, status (0 ok, 1 no tension-only solution,
+    2 no muscle for the moment)."""
+    f = w[0:3]
+    mo = w[3:6]
+    pt = w[6:9]
+    Rf = np.ascontiguousarray(Mf[:3, :3])
+    of = Mf[:3, 3].copy()
+    Rtj = np.ascontiguousarray(Mt[:3, :3])
+    otj = Mt[:3, 3].copy()
+    nk = kv.shape[0]
+    A = np.zeros((nk, nk))
+    r = 0
+    for i in range(rows1.shape[0]):
+        for j in range(nk):
+            A[r, j] = J1[rows1[i], kv[j]]
+        r += 1
+    for i in range(rows2.shape[0]):
+        for j in range(nk):
+            A[r, j] = J2[rows2[i], kv[j]]
+        r += 1
+    A[nk - 1, 0] = 1.0
+    A[nk - 1, 1] = 1.0
+    rhs = np.zeros(nk)
+    rhs[nk - 1] = 1.0
+    sk = _solve6(A, rhs)
+    # external wrench in the foot joint's LOCAL frame, moment about the joint origin
+    mx = mo[0] + (pt[1] - of[1]) * f[2] - (pt[2] - of[2]) * f[1]
+    my = mo[1] + (pt[2] - of[2]) * f[0] - (pt[0] - of[0]) * f[2]
+    mz = mo[2] + (pt[0] - of[0]) * f[1] - (pt[1] - of[1]) * f[0]
+    fl = Rf.T @ f
+    ml = Rf.T @ np.array([mx, my, mz])
+    tau = 0.0
+    for j in range(nk):
+        c = kv[j]
+        text = fl[0] * Jf[0, c] + fl[1] * Jf[1, c] + fl[2] * Jf[2, c] + ml[0] * Jf[3, c] + ml[1] * Jf[4, c] + ml[2] * Jf[5, c]
+        tau += sk[j] * (g[c] - text)
+    out[0] = tau
+    # eq. 9–10 on the active set
+    n = areas.shape[0]
+    ss = 0.0
+    for i in range(n):
+        b = feat[i, 0] * areas[i]
+        if (tau >= 0.0 and b > 0.0) or (tau < 0.0 and b < 0.0):
+            ss += b * b
+    if ss <= 0.0:
+        out[11] = 2.0
+        return
+    for i in range(n):
+        b = feat[i, 0] * areas[i]
+        if (tau >= 0.0 and b > 0.0) or (tau < 0.0 and b < 0.0):
+            out_F[i] = areas[i] * b * tau / ss
+        else:
+            out_F[i] = 0.0
+    # free-body diagram in the coupler frame
+    G = np.zeros(8)
+    for i in range(n):
+        for k in range(8):
+            G[k] += out_F[i] * feat[i, k]
+    t_pl = -G[7] / lig[6]
+    refR = _m3(Q, _Q_REFR)
+    refp = np.array([Q[_Q_REFP], Q[_Q_REFP + 1], Q[_Q_REFP + 2]])
+    tpR = _m3(Q, _Q_TIBPLACE_R)
+    tpp = np.array([Q[_Q_TIBPLACE_P], Q[_Q_TIBPLACE_P + 1], Q[_Q_TIBPLACE_P + 2]])
+    wRt = Rtj @ tpR
+    wRc = wRt @ refR.T
+    wOc = otj + Rtj @ tpp - wRc @ refp
+    Rt = wRc.T
+    fe = Rt @ f
+    rpt = Rt @ (pt - wOc)
+    me = Rt @ mo
+    gw = np.array([Q[_Q_G], Q[_Q_G + 1], Q[_Q_G + 2]])
+    gc = Rt @ gw
+    # foot CoM in the coupler frame at ankle angle θ
+    th = y[4]
+    cth, sth = math.cos(th), math.sin(th)
+    v = np.array([Q[_Q_COMREL], Q[_Q_COMREL + 1], Q[_Q_COMREL + 2]])
+    a = np.array([Q[_Q_ANKAX], Q[_Q_ANKAX + 1], Q[_Q_ANKAX + 2]])
+    axv = np.array([a[1] * v[2] - a[2] * v[1], a[2] * v[0] - a[0] * v[2], a[0] * v[1] - a[1] * v[0]])
+    av = (a[0] * v[0] + a[1] * v[1] + a[2] * v[2]) * (1.0 - cth)
+    rr = np.array([Q[_Q_AJC], Q[_Q_AJC + 1], Q[_Q_AJC + 2]]) + v * cth + axv * sth + a * av
+    cf = refR @ rr + refp
+    ct = np.array([Q[_Q_TIBCOM], Q[_Q_TIBCOM + 1], Q[_Q_TIBCOM + 2]])
+    mt, mf = Q[_Q_MT], Q[_Q_MF]
+    force = np.empty(3)
+    moment = np.empty(3)
+    for i in range(3):
+        force[i] = G[1 + i] + t_pl * lig[i] + fe[i] + (mt + mf) * gc[i]
+    Wt = mt * gc
+    Wf = mf * gc
+    m1 = np.array([rpt[1] * fe[2] - rpt[2] * fe[1], rpt[2] * fe[0] - rpt[0] * fe[2], rpt[0] * fe[1] - rpt[1] * fe[0]])
+    m2 = np.array([ct[1] * Wt[2] - ct[2] * Wt[1], ct[2] * Wt[0] - ct[0] * Wt[2], ct[0] * Wt[1] - ct[1] * Wt[0]])
+    m3 = np.array([cf[1] * Wf[2] - cf[2] * Wf[1], cf[2] * Wf[0] - cf[0] * Wf[2], cf[0] * Wf[1] - cf[1] * Wf[0]])
+    for i in range(3):
+        moment[i] = G[4 + i] + t_pl * lig[3 + i] + me[i] + m1[i] + m2[i] + m3[i]
+    acl, pcl, cont, m_icr, status = knee_solve(P, Q, y[3], force, moment)
+    out[1], out[2], out[3], out[4] = acl, pcl, cont, t_pl
+    out[5], out[6], out[7] = -force[0], -force[1], -force[2]
+    out[8] = m_icr
+    out[11] = status
+
+
+@njit(cache=True, error_model="numpy")
+def knee_solve(P, Q, phi, force, moment):
+    """:func:`lowlimb.knee.solve_knee` compiled: (acl, pcl, contact, moment about the ICR,
+    status 0 admissible / 1 no tension-only solution)."""
+    px, py, ok = _coupler(P, phi)
+    c, s = math.cos(phi), math.sin(phi)
+    dx, dy = P[_P_AF] - px, P[_P_AF + 1] - py
+    afx, afy = c * dx + s * dy, -s * dx + c * dy
+    dx, dy = P[_P_PF] - px, P[_P_PF + 1] - py
+    pfx, pfy = c * dx + s * dy, -s * dx + c * dy
+    atx, aty, ptx, pty = P[_P_AT], P[_P_AT + 1], P[_P_PT], P[_P_PT + 1]
+    uax, uay = afx - atx, afy - aty
+    nn = math.sqrt(uax * uax + uay * uay)
+    uax, uay = uax / nn, uay / nn
+    upx, upy = pfx - ptx, pfy - pty
+    nn = math.sqrt(upx * upx + upy * upy)
+    upx, upy = upx / nn, upy / nn
+    det = -uax * upy + upx * uay
+    rx, ry = ptx - atx, pty - aty
+    sig = (-rx * upy + upx * ry) / det
+    icx, icy = atx + sig * uax, aty + sig * uay
+    m_icr = moment[2] - (icx * force[1] - icy * force[0])
+    fx, fy = -force[0], -force[1]
+    nx, ny = Q[_Q_NORMAL], Q[_Q_NORMAL + 1]
+    acl = pcl = cont = 0.0
+    status = 1.0
+    dd = uax * ny - nx * uay
+    t = (fx * ny - nx * fy) / dd
+    n_ = (uax * fy - fx * uay) / dd
+    if t >= -1e-9 and n_ >= -1e-9:
+        acl, cont, status = max(t, 0.0), max(n_, 0.0), 0.0
+    else:
+        dd2 = upx * ny - nx * upy
+        t2 = (fx * ny - nx * fy) / dd2
+        n2 = (upx * fy - fx * upy) / dd2
+        if t2 >= -1e-9 and n2 >= -1e-9:
+            pcl, cont, status = max(t2, 0.0), max(n2, 0.0), 0.0
+        elif t >= 0.0:
+            acl, cont = t, max(n_, 0.0)
+        else:
+            pcl, cont = max(t2, 0.0), max(n2, 0.0)
+    return acl, pcl, cont, m_icr, status
+
