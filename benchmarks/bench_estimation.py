@@ -23,18 +23,8 @@ from lowlimb import model as M
 from lowlimb import muscles as MU
 from lowlimb import simulate as SIM
 from lowlimb import tables as T
+from lowlimb.report import PAPER_PORTIONS as PORTIONS
 from lowlimb.validation import icc
-
-#: The paper's Table 1 names for the vastus portions of the model.
-PORTIONS = {
-    "Vastint123": "VasInt1",
-    "VasMedInf12": "VasMedInf",
-    "VasMedMed12": "VasMedMed",
-    "VasMedSup34": "VasMedSup",
-    "VasLatSup12": "VasLatSup",
-    "VasInt456": "VasInt2",
-    "VasLatInf4": "VasLatInf",
-}
 
 
 def main() -> None:

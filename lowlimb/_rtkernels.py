@@ -104,6 +104,51 @@ def _matmul(A, B, out):
 
 
 @njit(cache=True, error_model="numpy")
+def _mm(A, B):
+    """3×3 product without BLAS (numba's @ calls gemm, far too slow at this size)."""
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = A[i, 0] * B[0, j] + A[i, 1] * B[1, j] + A[i, 2] * B[2, j]
+    return C
+
+
+@njit(cache=True, error_model="numpy")
+def _mtm(A, B):
+    """Aᵀ B for 3×3."""
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = A[0, i] * B[0, j] + A[1, i] * B[1, j] + A[2, i] * B[2, j]
+    return C
+
+
+@njit(cache=True, error_model="numpy")
+def _mmt(A, B):
+    """A Bᵀ for 3×3."""
+    C = np.empty((3, 3))
+    for i in range(3):
+        for j in range(3):
+            C[i, j] = A[i, 0] * B[j, 0] + A[i, 1] * B[j, 1] + A[i, 2] * B[j, 2]
+    return C
+
+
+@njit(cache=True, error_model="numpy")
+def _mv(A, v):
+    return np.array([A[0, 0] * v[0] + A[0, 1] * v[1] + A[0, 2] * v[2],
+                     A[1, 0] * v[0] + A[1, 1] * v[1] + A[1, 2] * v[2],
+                     A[2, 0] * v[0] + A[2, 1] * v[1] + A[2, 2] * v[2]])
+
+
+@njit(cache=True, error_model="numpy")
+def _mtv(A, v):
+    """Aᵀ v."""
+    return np.array([A[0, 0] * v[0] + A[1, 0] * v[1] + A[2, 0] * v[2],
+                     A[0, 1] * v[0] + A[1, 1] * v[1] + A[2, 1] * v[2],
+                     A[0, 2] * v[0] + A[1, 2] * v[1] + A[2, 2] * v[2]])
+
+
+@njit(cache=True, error_model="numpy")
 def _m3(P, k):
     M = np.empty((3, 3))
     for i in range(3):
@@ -136,6 +181,30 @@ def _coupler(P, phi):
 def chain(lm, P, iq, floating, q, y):
     """Landmarks (16, 3) → y (5,) and the closed q (nq,).  Returns 0 if ok, 1 if the knee
     cannot assemble at the measured flexion, 2 if the landmarks are degenerate."""
+    femR = np.empty((3, 3))
+    femp = np.empty(3)
+    pelR = np.empty((3, 3))
+    pelp = np.empty(3)
+    st = coordinates(lm, P, y, femR, femp, pelR, pelp)
+    if st != 0:
+        return st
+    # closure of the knee loops
+    if closure(P, y[3], iq, q) != 0:
+        return 1
+    q[iq[0]] = y[0]
+    q[iq[1]] = y[1]
+    q[iq[2]] = y[2]
+    q[iq[3]] = y[4]
+    if floating:
+        q[0], q[1], q[2] = pelp[0], pelp[1], pelp[2]
+        _quat(pelR, q)
+    return 0
+
+
+@njit(cache=True, error_model="numpy")
+def coordinates(lm, P, y, femR, femp, pelR, pelp):
+    """Landmarks (16, 3) → y (5,), the femur's and pelvis' world placements.  Returns 0,
+    or 2 for degenerate landmarks (coincident points)."""
     s = P[_P_SIDE]
     pel = np.empty((3, 3))
     fem = np.empty((3, 3))
@@ -158,32 +227,30 @@ def chain(lm, P, iq, floating, q, y):
     _frame(lm[14, 0] - lm[12, 0], lm[14, 1] - lm[12, 1], lm[14, 2] - lm[12, 2],
            s * (lm[15, 0] - lm[13, 0]), s * (lm[15, 1] - lm[13, 1]), s * (lm[15, 2] - lm[13, 2]), 2, foot)
     # model segment frames = landmark frames · offsets
-    pelR = np.empty((3, 3))
     _matmul(pel, _m3(P, _P_OFF_PEL_R), pelR)
-    pelp = np.empty(3)
     for i in range(3):
         pelp[i] = ma[i] + pel[i, 0] * P[_P_OFF_PEL_P] + pel[i, 1] * P[_P_OFF_PEL_P + 1] + pel[i, 2] * P[_P_OFF_PEL_P + 2]
-    femR = np.empty((3, 3))
+        femp[i] = hjc[i]
     tibR = np.empty((3, 3))
     footR = np.empty((3, 3))
     _matmul(fem, _m3(P, _P_OFF_FEM_R), femR)
     _matmul(tib, _m3(P, _P_OFF_TIB_R), tibR)
     _matmul(foot, _m3(P, _P_OFF_FOOT_R), footR)
     # hip: pelvis_R_femur = Rz Rx Ry
-    R = pelR.T @ femR
+    R = _mtm(pelR, femR)
     beta = math.asin(max(-1.0, min(1.0, R[2, 1])))
     alpha = math.atan2(-R[0, 1], R[1, 1])
     gamma = math.atan2(-R[2, 0], R[2, 2])
     # knee: Kᵀ femur_R_tibia refᵀ = Rz(φ)
-    A = femR @ _m3(P, _P_K)
-    B = tibR @ _m3(P, _P_REF_R).T
+    A = _mm(femR, _m3(P, _P_K))
+    B = _mmt(tibR, _m3(P, _P_REF_R))
     m00 = A[0, 0] * B[0, 0] + A[1, 0] * B[1, 0] + A[2, 0] * B[2, 0]
     m01 = A[0, 0] * B[0, 1] + A[1, 0] * B[1, 1] + A[2, 0] * B[2, 1]
     m10 = A[0, 1] * B[0, 0] + A[1, 1] * B[1, 0] + A[2, 1] * B[2, 0]
     m11 = A[0, 1] * B[0, 1] + A[1, 1] * B[1, 1] + A[2, 1] * B[2, 1]
     phi = math.atan2(m10 - m01, m00 + m11)
     # ankle
-    Q = (tibR @ _m3(P, _P_F0)).T @ footR
+    Q = _mtm(_mm(tibR, _m3(P, _P_F0)), footR)
     a0, a1, a2 = P[_P_ALOC], P[_P_ALOC + 1], P[_P_ALOC + 2]
     wa = (Q[2, 1] - Q[1, 2]) * a0 + (Q[0, 2] - Q[2, 0]) * a1 + (Q[1, 0] - Q[0, 1]) * a2
     tr = Q[0, 0] + Q[1, 1] + Q[2, 2]
@@ -197,16 +264,6 @@ def chain(lm, P, iq, floating, q, y):
     for i in range(5):
         if not math.isfinite(y[i]):
             return 2  # degenerate landmark geometry (coincident points)
-    # closure of the knee loops
-    if closure(P, phi, iq, q) != 0:
-        return 1
-    q[iq[0]] = y[0]
-    q[iq[1]] = y[1]
-    q[iq[2]] = y[2]
-    q[iq[3]] = y[4]
-    if floating:
-        q[0], q[1], q[2] = pelp[0], pelp[1], pelp[2]
-        _quat(pelR, q)
     return 0
 
 
@@ -251,16 +308,16 @@ def closure(P, phi, iq, q):
     Rz = np.zeros((3, 3))
     Rz[0, 0], Rz[0, 1], Rz[1, 0], Rz[1, 1], Rz[2, 2] = c, -s, s, c, 1.0
     K = _m3(P, _P_K)
-    R_ft = K @ (Rz @ _m3(P, _P_REF_R))
+    R_ft = _mm(K, _mm(Rz, _m3(P, _P_REF_R)))
     rp = np.array([P[_P_REF_P], P[_P_REF_P + 1], P[_P_REF_P + 2]])
-    pk = Rz @ rp
+    pk = _mv(Rz, rp)
     pk[0] += px
     pk[1] += py
-    p_ft = K @ pk
+    p_ft = _mv(K, pk)
     for i in range(3):
         p_ft[i] += P[_P_KP + i]
     lt = np.array([P[_P_LIGT], P[_P_LIGT + 1], P[_P_LIGT + 2]])
-    tt = R_ft @ lt + p_ft
+    tt = _mv(R_ft, lt) + p_ft
     d = np.empty(3)
     rpp = np.empty(3)
     w = np.empty(3)
@@ -281,8 +338,8 @@ def closure(P, phi, iq, q):
     q[iq[7]] = th
     ct, st = math.cos(th), math.sin(th)
     apex = cp + ct * rpp + st * w
-    dt = R_ft.T @ (apex - p_ft) - lt
-    dl = _m3(P, _P_LIGR).T @ dt
+    dt = _mtv(R_ft, apex - p_ft) - lt
+    dl = _mtv(_m3(P, _P_LIGR), dt)
     n = math.sqrt(dl[0] * dl[0] + dl[1] * dl[1] + dl[2] * dl[2])
     q[iq[8]] = math.atan2(dl[1], dl[0])
     q[iq[9]] = -math.asin(max(-1.0, min(1.0, dl[2] / n)))
@@ -481,13 +538,31 @@ def finish(g, J1, rows1, J2, rows2, kv, Jf, Mf, Mt, w, y, feat, lig, areas, P, Q
     mx = mo[0] + (pt[1] - of[1]) * f[2] - (pt[2] - of[2]) * f[1]
     my = mo[1] + (pt[2] - of[2]) * f[0] - (pt[0] - of[0]) * f[2]
     mz = mo[2] + (pt[0] - of[0]) * f[1] - (pt[1] - of[1]) * f[0]
-    fl = Rf.T @ f
-    ml = Rf.T @ np.array([mx, my, mz])
+    fl = _mtv(Rf, f)
+    ml = _mtv(Rf, np.array([mx, my, mz]))
     tau = 0.0
     for j in range(nk):
         c = kv[j]
         text = fl[0] * Jf[0, c] + fl[1] * Jf[1, c] + fl[2] * Jf[2, c] + ml[0] * Jf[3, c] + ml[1] * Jf[4, c] + ml[2] * Jf[5, c]
         tau += sk[j] * (g[c] - text)
+    out[0] = tau
+    refR = _m3(Q, _Q_REFR)
+    refp = np.array([Q[_Q_REFP], Q[_Q_REFP + 1], Q[_Q_REFP + 2]])
+    tpR = _m3(Q, _Q_TIBPLACE_R)
+    tpp = np.array([Q[_Q_TIBPLACE_P], Q[_Q_TIBPLACE_P + 1], Q[_Q_TIBPLACE_P + 2]])
+    wRt = _mm(Rtj, tpR)
+    wRc = _mmt(wRt, refR)
+    wOc = otj + _mv(Rtj, tpp) - _mv(wRc, refp)
+    distribute_fbd(tau, y, feat, lig, areas, P, Q, wRc, wOc, w, out_F, out)
+
+
+@njit(cache=True, error_model="numpy")
+def distribute_fbd(tau, y, feat, lig, areas, P, Q, wRc, wOc, w, out_F, out):
+    """Eq. 9–10 with F ≥ 0 for τ_Mus = ``tau``, then the tibia + foot free-body diagram in
+    the coupler frame (placement ``wRc``, ``wOc`` in the world).  ``out`` as :func:`finish`."""
+    f = w[0:3]
+    mo = w[3:6]
+    pt = w[6:9]
     out[0] = tau
     # eq. 9–10 on the active set
     n = areas.shape[0]
@@ -513,17 +588,12 @@ def finish(g, J1, rows1, J2, rows2, kv, Jf, Mf, Mt, w, y, feat, lig, areas, P, Q
     t_pl = -G[7] / lig[6]
     refR = _m3(Q, _Q_REFR)
     refp = np.array([Q[_Q_REFP], Q[_Q_REFP + 1], Q[_Q_REFP + 2]])
-    tpR = _m3(Q, _Q_TIBPLACE_R)
-    tpp = np.array([Q[_Q_TIBPLACE_P], Q[_Q_TIBPLACE_P + 1], Q[_Q_TIBPLACE_P + 2]])
-    wRt = Rtj @ tpR
-    wRc = wRt @ refR.T
-    wOc = otj + Rtj @ tpp - wRc @ refp
-    Rt = wRc.T
-    fe = Rt @ f
-    rpt = Rt @ (pt - wOc)
-    me = Rt @ mo
+    Rt = wRc.T.copy()
+    fe = _mv(Rt, f)
+    rpt = _mv(Rt, pt - wOc)
+    me = _mv(Rt, mo)
     gw = np.array([Q[_Q_G], Q[_Q_G + 1], Q[_Q_G + 2]])
-    gc = Rt @ gw
+    gc = _mv(Rt, gw)
     # foot CoM in the coupler frame at ankle angle θ
     th = y[4]
     cth, sth = math.cos(th), math.sin(th)
@@ -532,7 +602,7 @@ def finish(g, J1, rows1, J2, rows2, kv, Jf, Mf, Mt, w, y, feat, lig, areas, P, Q
     axv = np.array([a[1] * v[2] - a[2] * v[1], a[2] * v[0] - a[0] * v[2], a[0] * v[1] - a[1] * v[0]])
     av = (a[0] * v[0] + a[1] * v[1] + a[2] * v[2]) * (1.0 - cth)
     rr = np.array([Q[_Q_AJC], Q[_Q_AJC + 1], Q[_Q_AJC + 2]]) + v * cth + axv * sth + a * av
-    cf = refR @ rr + refp
+    cf = _mv(refR, rr) + refp
     ct = np.array([Q[_Q_TIBCOM], Q[_Q_TIBCOM + 1], Q[_Q_TIBCOM + 2]])
     mt, mf = Q[_Q_MT], Q[_Q_MF]
     force = np.empty(3)
@@ -596,3 +666,152 @@ def knee_solve(P, Q, phi, force, moment):
             pcl, cont = max(t2, 0.0), max(n2, 0.0)
     return acl, pcl, cont, m_icr, status
 
+
+
+@njit(cache=True, error_model="numpy")
+def batch_front(lm, P, ia, ib, ref, tol, gint, gfloat, gdeltas, values, gmus, ys, femR, femp, feat, lig, status):
+    """:func:`front` over frames for the vectorised run (no closure: the run's generalized
+    forces are virtual work about the ICR).  ``status`` as :func:`front`'s codes."""
+    nf = lm.shape[0]
+    pelR = np.empty((3, 3))
+    pelp = np.empty(3)
+    for fr in range(nf):
+        ok = True
+        for i in range(lm.shape[1]):
+            for k in range(3):
+                if not math.isfinite(lm[fr, i, k]):
+                    ok = False
+        if not ok:
+            status[fr] = 4
+            continue
+        bad = False
+        for p in range(ia.shape[0]):
+            a, b = ia[p], ib[p]
+            dx = lm[fr, a, 0] - lm[fr, b, 0]
+            dy = lm[fr, a, 1] - lm[fr, b, 1]
+            dz = lm[fr, a, 2] - lm[fr, b, 2]
+            if abs(math.sqrt(dx * dx + dy * dy + dz * dz) - ref[p]) > tol:
+                bad = True
+        if bad:
+            status[fr] = 3
+            continue
+        st = coordinates(lm[fr], P, ys[fr], femR[fr], femp[fr], pelR, pelp)
+        if st != 0:
+            status[fr] = st
+            continue
+        if not lookup_packed(ys[fr], gint, gfloat, gdeltas, values, gmus, 8, feat[fr], lig[fr]):
+            status[fr] = 6
+            continue
+        status[fr] = 0
+
+
+@njit(cache=True, error_model="numpy")
+def _foot_com_coupler(Q, theta):
+    v0, v1, v2 = Q[_Q_COMREL], Q[_Q_COMREL + 1], Q[_Q_COMREL + 2]
+    a0, a1, a2 = Q[_Q_ANKAX], Q[_Q_ANKAX + 1], Q[_Q_ANKAX + 2]
+    c, s = math.cos(theta), math.sin(theta)
+    av = (a0 * v0 + a1 * v1 + a2 * v2) * (1.0 - c)
+    r = np.array([Q[_Q_AJC] + v0 * c + (a1 * v2 - a2 * v1) * s + a0 * av,
+                  Q[_Q_AJC + 1] + v1 * c + (a2 * v0 - a0 * v2) * s + a1 * av,
+                  Q[_Q_AJC + 2] + v2 * c + (a0 * v1 - a1 * v0) * s + a2 * av])
+    return _mv(_m3(Q, _Q_REFR), r) + np.array([Q[_Q_REFP], Q[_Q_REFP + 1], Q[_Q_REFP + 2]])
+
+
+@njit(cache=True, error_model="numpy")
+def batch_run(lm, W, P, Q, areas, ia, ib, ref, tol, gint, gfloat, gdeltas, values, gmus, ys, F, out, status):
+    """The SGM over frames (the vectorised :meth:`Estimator.run`): :func:`batch_front`'s
+    checks, coordinates and lookup, then the knee generalized forces as virtual work about
+    the instantaneous centre — τ = a·Σ(c − ICR) × W + a·((P − ICR) × F_ext + M_ext), the
+    quantity Pinocchio's S-mapped gravity and foot Jacobian give the step (tests compare
+    them) — then :func:`distribute_fbd`.  ``status``: :func:`front`'s codes (7: no muscle
+    for the moment, 8: no tension-only solution)."""
+    nf = lm.shape[0]
+    nm = areas.shape[0]
+    femR = np.empty((3, 3))
+    femp = np.empty(3)
+    pelR = np.empty((3, 3))
+    pelp = np.empty(3)
+    feat = np.empty((nm, 8))
+    lig = np.empty(7)
+    K = _m3(P, _P_K)
+    Kp = np.array([P[_P_KP], P[_P_KP + 1], P[_P_KP + 2]])
+    g = np.array([Q[_Q_G], Q[_Q_G + 1], Q[_Q_G + 2]])
+    tcom = np.array([Q[_Q_TIBCOM], Q[_Q_TIBCOM + 1], Q[_Q_TIBCOM + 2]])
+    mt, mf = Q[_Q_MT], Q[_Q_MF]
+    o = np.empty(12)
+    Fi = np.empty(nm)
+    for fr in range(nf):
+        bad = False
+        for i in range(lm.shape[1]):
+            for k in range(3):
+                if not math.isfinite(lm[fr, i, k]):
+                    bad = True
+        if bad:
+            status[fr] = 4
+            continue
+        for k in range(9):
+            if not math.isfinite(W[fr, k]):
+                bad = True
+        if bad:
+            status[fr] = 5
+            continue
+        for p in range(ia.shape[0]):
+            a, b = ia[p], ib[p]
+            dx = lm[fr, a, 0] - lm[fr, b, 0]
+            dy = lm[fr, a, 1] - lm[fr, b, 1]
+            dz = lm[fr, a, 2] - lm[fr, b, 2]
+            if abs(math.sqrt(dx * dx + dy * dy + dz * dz) - ref[p]) > tol:
+                bad = True
+        if bad:
+            status[fr] = 3
+            continue
+        y = ys[fr]
+        st = coordinates(lm[fr], P, y, femR, femp, pelR, pelp)
+        if st != 0:
+            status[fr] = st
+            continue
+        if not lookup_packed(y, gint, gfloat, gdeltas, values, gmus, 8, feat, lig):
+            status[fr] = 6
+            continue
+        phi = y[3]
+        px, py, ok = _coupler(P, phi)
+        if not ok:
+            status[fr] = 1
+            continue
+        c, s = math.cos(phi), math.sin(phi)
+        Rz = np.zeros((3, 3))
+        Rz[0, 0], Rz[0, 1], Rz[1, 0], Rz[1, 1], Rz[2, 2] = c, -s, s, c, 1.0
+        wRc = _mm(femR, _mm(K, Rz))
+        wOc = _mv(femR, _mv(K, np.array([px, py, 0.0])) + Kp) + femp
+        # ICR in the coupler frame: crossing of the cruciate lines (as knee_solve)
+        dx, dy = P[_P_AF] - px, P[_P_AF + 1] - py
+        afx, afy = c * dx + s * dy, -s * dx + c * dy
+        dx, dy = P[_P_PF] - px, P[_P_PF + 1] - py
+        pfx, pfy = c * dx + s * dy, -s * dx + c * dy
+        atx, aty, ptx, pty = P[_P_AT], P[_P_AT + 1], P[_P_PT], P[_P_PT + 1]
+        uax, uay = afx - atx, afy - aty
+        upx, upy = pfx - ptx, pfy - pty
+        det = -uax * upy + upx * uay
+        sig = (-(ptx - atx) * upy + upx * (pty - aty)) / det
+        icr = _mv(wRc, np.array([atx + sig * uax, aty + sig * uay, 0.0])) + wOc
+        ax = wRc[:, 2].copy()
+        ct = _mv(wRc, tcom) + wOc - icr
+        cf = _mv(wRc, _foot_com_coupler(Q, y[4])) + wOc - icr
+        Wt = mt * g
+        Wf = mf * g
+        rp = W[fr, 6:9] - icr
+        fx, fy, fz = W[fr, 0], W[fr, 1], W[fr, 2]
+        m = np.array([ct[1] * Wt[2] - ct[2] * Wt[1] + cf[1] * Wf[2] - cf[2] * Wf[1]
+                      + W[fr, 3] + rp[1] * fz - rp[2] * fy,
+                      ct[2] * Wt[0] - ct[0] * Wt[2] + cf[2] * Wf[0] - cf[0] * Wf[2]
+                      + W[fr, 4] + rp[2] * fx - rp[0] * fz,
+                      ct[0] * Wt[1] - ct[1] * Wt[0] + cf[0] * Wf[1] - cf[1] * Wf[0]
+                      + W[fr, 5] + rp[0] * fy - rp[1] * fx])
+        tau = -(ax[0] * m[0] + ax[1] * m[1] + ax[2] * m[2])
+        o[11] = 0.0
+        distribute_fbd(tau, y, feat, lig, areas, P, Q, wRc, wOc, W[fr], Fi, o)
+        for i in range(nm):
+            F[fr, i] = Fi[i]
+        for k in range(12):
+            out[fr, k] = o[k]
+        status[fr] = 0 if o[11] == 0.0 else (8 if o[11] == 1.0 else 7)

@@ -18,17 +18,16 @@ free-body diagram including the segments' inertial forces.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
 import numpy as np
 import pinocchio as pin
 
 from . import fourbar as fbk
-from .distribution import distribute_qp, epsilon
+from .distribution import distribute_qp
 from .errors import ConvergenceError, InputError, LowLimbError
 from .kinematics import LandmarkChecker, coordinates_from_landmarks, frame_offsets
-from .knee import KneeForces, knee_geometry, ligament_unit_load, solve_knee, unit_loads_exact
+from .knee import knee_forces_exact
 from .landmarks import LANDMARKS
 from .model import closure_q, coupling, create_data, inverse_dynamics
 from .muscles import length_gradients_q, path_state
@@ -48,6 +47,10 @@ STATUSES = (
 )
 
 GRAVITY = np.array([0.0, 0.0, -9.81])
+#: Status of each code of :func:`lowlimb._rtkernels.batch_run`.
+_RUN_STATUS = {0: "ok", 1: "closure_failed", 2: "implausible_landmarks", 3: "implausible_landmarks",
+               4: "missing_landmarks", 5: "bad_wrench", 6: "outside_workspace", 7: "no_muscle_for_moment",
+               8: "no_tension_only_solution"}
 #: Status of each non-zero code of :func:`lowlimb._rtkernels.front`.
 _FRONT_STATUS = {1: "closure_failed", 2: "implausible_landmarks", 3: "implausible_landmarks", 4: "missing_landmarks",
                  5: "bad_wrench", 6: "outside_workspace"}
@@ -246,7 +249,7 @@ class Estimator:
         """Pack the constants and table groups for :mod:`lowlimb._rtkernels`."""
         from . import _rtkernels as K_
 
-        model, subj, tb = self.model, self.model.subject, self.tables
+        model, tb = self.model, self.tables
         groups = list(tb.groups) + [tb.ligament]
         ng = len(groups)
         dmax = max(len(g.coords) for g in groups)
@@ -332,6 +335,8 @@ class Estimator:
         q0 = closure_q(model, create_data(model), np.zeros(5))
         lm0 = landmarks_at(model, create_data(model), q0)
         self.step(lm0, np.zeros(3), np.zeros(3), np.zeros(3))
+        z = np.zeros((2, 3))
+        self.run_arrays(np.arange(2.0), np.stack([lm0, lm0]), z, z, z)
 
     def step(self, landmarks_m, force_n, moment_nm, point_m, *, time_s: float = 0.0) -> Estimate:
         """Estimate one frame (the real-time path).
@@ -399,113 +404,30 @@ class Estimator:
         return self.run_arrays(trial.time_s, lm, f, mo, pt)
 
     def run_arrays(self, time_s, lm, f, mo, pt) -> TrialEstimate:
-        """:meth:`run` on raw arrays: landmarks (n, 16, 3), wrench (n, 3) ×3."""
-        model = self.model
-        subj = model.subject
+        """:meth:`run` on raw arrays: landmarks (n, 16, 3), wrench (n, 3) ×3 (compiled loop
+        over frames, :func:`lowlimb._rtkernels.batch_run`)."""
         nf = lm.shape[0]
         n = self.n_muscles
-        status = np.full(nf, "ok", dtype=object)
-        missing, implausible = self.checker.check(lm)
-        bad_w = ~(np.isfinite(f).all(axis=1) & np.isfinite(mo).all(axis=1) & np.isfinite(pt).all(axis=1))
-        kin = coordinates_from_landmarks(model, lm, offsets=self._offsets)
-        y = kin.y
-        lk = self.tables.lookup_batch(np.nan_to_num(y, nan=1e9))
-        fr = kin.frames
-        # model-consistent tibia/foot kinematics from the femur frame and y
-        four = subj.knee.fourbar
-        phi = np.where(lk.inside, y[:, 3], 0.0)
-        R2, p2 = fbk.coupler_pose(four, phi, check=False)
-        K = subj.knee.femur_M_plane
-        Rc_f = np.zeros((nf, 3, 3))
-        Rc_f[:, :2, :2] = R2
-        Rc_f[:, 2, 2] = 1.0
-        femur_R_c = np.einsum("ij,njk->nik", K.rotation, Rc_f)
-        femur_o_c = np.einsum("ij,nj->ni", K.rotation[:, :2], p2) + K.translation_m
-        world_R_c = np.einsum("nij,njk->nik", fr.femur_R, femur_R_c)
-        world_o_c = np.einsum("nij,nj->ni", fr.femur_R, femur_o_c) + fr.femur_p
-        ref = subj.knee.plane_M_tibia_ref
-        world_R_t = np.einsum("nij,jk->nik", world_R_c, ref.rotation)
-        world_p_t = np.einsum("nij,j->ni", world_R_c, ref.translation_m) + world_o_c
-        # foot: tibia_M_foot(θ) = F0 R(a_loc, θ) with translation about the ankle centre
-        ank = subj.ankle
-        F0 = ank.tibia_M_foot_ref
-        a_loc = F0.rotation.T @ ank.axis_tibia
-        th = np.where(lk.inside, y[:, 4], 0.0)
-        Ra = _rodrigues(a_loc, th)
-        t_R_f = np.einsum("ij,njk->nik", F0.rotation, Ra)
-        ajc_in_foot = F0.inverse().act(ank.point_tibia_m)
-        t_p_f = ank.point_tibia_m - np.einsum("nij,j->ni", t_R_f, ajc_in_foot)
-        world_R_f = np.einsum("nij,njk->nik", world_R_t, t_R_f)
-        world_p_f = np.einsum("nij,nj->ni", world_R_t, t_p_f) + world_p_t
-        # knee axis and ICR in the world
-        a_w = world_R_c[:, :, 2]
-        icr_c = np.zeros((nf, 3))
-        geoms = _knee_geometry_batch(subj, phi)
-        icr_c[:, :2] = geoms["icr"]
-        icr_w = np.einsum("nij,nj->ni", world_R_c, icr_c) + world_o_c
-        # gravity + external generalized force on the knee, virtual work about the ICR
-        mt, ct = self._masses["tibia"]
-        mf, cf = self._masses["foot"]
-        ct_w = np.einsum("nij,j->ni", world_R_t, ct) + world_p_t
-        cf_w = np.einsum("nij,j->ni", world_R_f, cf) + world_p_f
-        Wt, Wf = mt * GRAVITY, mf * GRAVITY
-        m_ext = mo + np.cross(pt - icr_w, f)
-        tau_g = np.einsum("ni,ni->n", a_w, np.cross(ct_w - icr_w, Wt) + np.cross(cf_w - icr_w, Wf))
-        tau_e = np.einsum("ni,ni->n", a_w, m_ext)
-        tau = -(tau_g + tau_e)
-        ep, en = epsilon(lk.coefficients_m, self.areas)
-        eps = np.where((tau >= 0)[:, None], ep, en)
-        F = eps * tau[:, None]
-        # knee FBD, vectorised
-        t_pl = -np.einsum("nm,nm->n", F, lk.patella_moment_m) / lk.ligament_patella_moment_m
-        force = np.einsum("nm,nmk->nk", F, lk.unit_force) + t_pl[:, None] * lk.ligament_force
-        moment = np.einsum("nm,nmk->nk", F, lk.unit_moment_m) + t_pl[:, None] * lk.ligament_moment_m
-        Rt = np.transpose(world_R_c, (0, 2, 1))
-        fe = np.einsum("nij,nj->ni", Rt, f)
-        force += fe
-        moment += np.einsum("nij,nj->ni", Rt, mo) + np.cross(np.einsum("nij,nj->ni", Rt, pt - world_o_c), fe)
-        for W, c_w in ((Wt, ct_w), (Wf, cf_w)):
-            w_c = np.einsum("nij,j->ni", Rt, W)
-            force += w_c
-            moment += np.cross(np.einsum("nij,nj->ni", Rt, c_w - world_o_c), w_c)
-        kn = _solve_knee_batch(geoms, force, moment)
-        # statuses, in order of precedence
-        no_muscle = ~np.any(eps != 0, axis=1) & (tau != 0)
-        status[~kn["admissible"]] = "no_tension_only_solution"
-        status[no_muscle] = "no_muscle_for_moment"
-        status[~lk.inside] = "outside_workspace"
-        status[bad_w] = "bad_wrench"
-        status[implausible] = "implausible_landmarks"
-        status[missing] = "missing_landmarks"
-        bad = np.isin(status, ["ok", "no_tension_only_solution"], invert=True)
-        out = dict(tau=tau, F=F, acl=kn["acl"], pcl=kn["pcl"], contact=kn["contact"], tpl=t_pl, res=-force, mres=kn["m_icr"])
-        for k, v in out.items():
-            v = np.array(v, dtype=float)
-            v[bad] = np.nan
-            out[k] = v
-        yy = y.copy()
-        yy[missing] = np.nan
+        K_ = self._K
+        lm = np.ascontiguousarray(lm, dtype=float)
+        W = np.ascontiguousarray(np.concatenate([f, mo, pt], axis=1), dtype=float)
+        y = np.full((nf, 5), np.nan)
+        F = np.full((nf, n), np.nan)
+        out = np.full((nf, 12), np.nan)
+        code = np.zeros(nf, dtype=np.int64)
+        K_.batch_run(lm, W, self._chain.P, self._Q, self.areas, self._ia, self._ib, self._ref, self.checker.tolerance_m,
+                     self._gint, self._gfloat, self._gdeltas, self._gvalues, self._gmus, y, F, out, code)
+        status = np.array([_RUN_STATUS[c] for c in code], dtype=object).astype(str)
+        bad = ~np.isin(code, (0, 8))
+        F[bad] = np.nan
+        out[bad] = np.nan
+        y[np.isin(code, (2, 3, 4, 5))] = np.nan
         return TrialEstimate(
-            time_s=np.asarray(time_s, float), status=status.astype(str), y=yy, tau_knee_nm=out["tau"], forces_n=out["F"],
-            acl_n=out["acl"], pcl_n=out["pcl"], contact_n=out["contact"], patellar_ligament_n=out["tpl"],
-            resultant_n=out["res"], moment_residual_nm=out["mres"], muscle_names=self.muscle_set.names, model="sgm",
+            time_s=np.asarray(time_s, float), status=status, y=y, tau_knee_nm=out[:, 0], forces_n=F,
+            acl_n=out[:, 1], pcl_n=out[:, 2], contact_n=out[:, 3], patellar_ligament_n=out[:, 4],
+            resultant_n=out[:, 5:8], moment_residual_nm=out[:, 8], muscle_names=self.muscle_set.names, model="sgm",
             tau_inertia_nm=np.zeros(nf),
         )
-
-
-def _cross_t(a, b):
-    return [a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]]
-
-
-def _cross3(a, b):
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-def _knee_column(model, data, q):
-    """∂q/∂φ on the knee-loop joints from Pinocchio's constraint Jacobians."""
-    from .model import knee_coupling
-
-    return knee_coupling(model, data, q)
 
 
 def _rodrigues(a, th):
@@ -679,8 +601,6 @@ def run_fdm(
     F_all = np.full((nf, n), np.nan)
     R_all = np.full((nf, 3), np.nan)
     status = np.full(nf, "ok", dtype=object)
-    subj = model.subject
-    masses = {s: (subj.segments[s].mass_kg, subj.segments[s].com_m) for s in ("tibia", "foot")}
     for i in range(nf):
         if missing[i]:
             status[i] = "missing_landmarks"
@@ -724,39 +644,8 @@ def run_fdm(
         # knee FBD with inertia
         pin.forwardKinematics(pm, pd, q, v, a)
         pin.updateFramePlacements(pm, pd)
-        Fu, Mu, pmu = unit_loads_exact(model, muscle_set, data, st)
-        fl, ml, mlp = ligament_unit_load(model, data)
-        oMt = pd.oMf[model.frame_id["tibia"]]
-        ref = subj.knee.plane_M_tibia_ref
-        wRc = oMt.rotation @ ref.rotation.T
-        wOc = oMt.translation - wRc @ ref.translation_m
-        Rt = wRc.T
-        t_pl = -float(F @ pmu) / mlp
-        force = F @ Fu + t_pl * fl
-        moment = F @ Mu + t_pl * ml
-        fe = Rt @ f[i]
-        force += fe
-        moment += Rt @ mo[i] + np.cross(Rt @ (pt[i] - wOc), fe)
-        for seg in ("tibia", "foot"):
-            mass, com = masses[seg]
-            oMf = pd.oMf[model.frame_id[seg]]
-            c_w = oMf.act(com)
-            W = Rt @ (mass * GRAVITY)
-            force += W
-            moment += np.cross(Rt @ (c_w - wOc), W)
-        if inertia:
-            for jn in ("knee_acl_tibia", "ankle"):
-                j = model.joint_id[jn]
-                I = pm.inertias[j]
-                h = I * pd.a[j] + pd.v[j].cross(I * pd.v[j])
-                hw = pd.oMi[j].act(h)  # world, about the world origin
-                fw = -hw.linear
-                mw = -hw.angular  # about world origin
-                fc = Rt @ fw
-                force += fc
-                moment += Rt @ (mw - np.cross(wOc, fw))
-        geom = knee_geometry(subj, y[i, 3])
-        kf = solve_knee(geom, force, moment, t_pl)
+        kf = knee_forces_exact(model, muscle_set, data, st, F, f[i], mo[i], pt[i], phi=y[i, 3], inertia=inertia)
+        t_pl = kf.patellar_ligament_n
         if not kf.admissible:
             status[i] = "no_tension_only_solution"
         res["tau"][i] = tau_mus[kidx]

@@ -26,7 +26,8 @@ import numpy as np
 
 from . import fourbar as fbk
 
-__all__ = ["KneeForces", "KneeGeometry", "knee_geometry", "solve_knee", "unit_loads_exact", "ligament_unit_load"]
+__all__ = ["KneeForces", "KneeGeometry", "knee_geometry", "solve_knee", "unit_loads_exact", "ligament_unit_load",
+           "knee_forces_exact"]
 
 
 @dataclass(frozen=True)
@@ -220,3 +221,46 @@ def ligament_unit_load(model, data) -> tuple[np.ndarray, np.ndarray, float]:
     ax_w = oMf.rotation @ knee.patella_axis_femur
     m_lig = float(np.cross(apex - pf_w, -u) @ ax_w)
     return R.T @ u, R.T @ np.cross(tt - o, u), m_lig
+
+
+def knee_forces_exact(model, muscle_set, data, state, forces_n, force_ext_n, moment_ext_nm, point_m, *,
+                      phi: float, inertia: bool) -> KneeForces:
+    """The free-body diagram of tibia + foot at the configuration in ``data`` (forward
+    kinematics with velocities and accelerations already run when ``inertia``), with exact
+    muscle geometry (``state``: :func:`lowlimb.muscles.path_state`).
+
+    Known loads: the muscles' pulls, the patellar ligament (patella hinge equilibrium), the
+    external wrench (world; moment about ``point_m``), gravity of tibia and foot, and with
+    ``inertia`` the d'Alembert wrenches of the tibia and foot bodies.  Used by the full
+    dynamic model and by the simulator's truth.
+    """
+    from .estimation import GRAVITY
+
+    pm, pd = model.pin_model, data.pin_data
+    subj = model.subject
+    F = np.asarray(forces_n, float)
+    Fu, Mu, pmu = unit_loads_exact(model, muscle_set, data, state)
+    fl, ml, mlp = ligament_unit_load(model, data)
+    R, o = _coupler_placement(model, data)
+    Rt = R.T
+    t_pl = -float(F @ pmu) / mlp
+    force = F @ Fu + t_pl * fl
+    moment = F @ Mu + t_pl * ml
+    fe = Rt @ np.asarray(force_ext_n, float)
+    force += fe
+    moment += Rt @ np.asarray(moment_ext_nm, float) + np.cross(Rt @ (np.asarray(point_m, float) - o), fe)
+    for seg in ("tibia", "foot"):
+        g = subj.segments[seg]
+        c_w = pd.oMf[model.frame_id[seg]].act(g.com_m)
+        W = Rt @ (g.mass_kg * GRAVITY)
+        force += W
+        moment += np.cross(Rt @ (c_w - o), W)
+    if inertia:
+        for jn in ("knee_acl_tibia", "ankle"):
+            j = model.joint_id[jn]
+            inertia_j = pm.inertias[j]
+            hw = pd.oMi[j].act(inertia_j * pd.a[j] + pd.v[j].cross(inertia_j * pd.v[j]))  # world, about the origin
+            fw, mw = -hw.linear, -hw.angular
+            force += Rt @ fw
+            moment += Rt @ (mw - np.cross(o, fw))
+    return solve_knee(knee_geometry(subj, float(phi)), force, moment, t_pl)

@@ -36,9 +36,7 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from . import fourbar as fbk
 from .errors import BundleError, ConvergenceError, InputError, ModelError
-from .geometry import circle_point_at_distance
 from .realtime import KneeClosure
 from .subject import Subject, subject_from_json_dict
 from .urdf import MODEL_FORMAT, MODEL_VERSION

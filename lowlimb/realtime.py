@@ -1,9 +1,10 @@
-"""Scalar fast paths for the real-time step (pure-Python float arithmetic).
+"""The analytic knee closure and the per-frame landmark chain, on the compiled kernels.
 
-For 3-vectors, numpy's per-call overhead (~1 µs) dwarfs the arithmetic, so the per-frame
-landmark → coordinate → closed-chain configuration chain is written here with Python
-floats.  It computes exactly what :mod:`lowlimb.kinematics` and :func:`lowlimb.model.closure_q`
-compute (tests compare them to 1e-12); nothing here is a different model.
+:func:`pack_chain_constants` lays a subject's constants out for
+:mod:`lowlimb._rtkernels`; :class:`KneeClosure` (used by :func:`lowlimb.model.closure_q`)
+and :class:`FastChain` (used by the real-time estimator) call the kernels.  They compute
+exactly what :mod:`lowlimb.kinematics` and the loop-closure definitions compute (tests
+compare them to 1e-12 against Pinocchio's constraint residuals and the numpy kinematics).
 """
 
 from __future__ import annotations
@@ -12,110 +13,9 @@ import math
 
 import numpy as np
 
-from . import fourbar as fbk
 from .kinematics import frame_offsets
-from .landmarks import LANDMARKS
-from .urdf import ligament_frame_rotation
 
 __all__ = ["FastChain", "KneeClosure", "pack_chain_constants"]
-
-_IDX = {n: i for i, n in enumerate(LANDMARKS)}
-
-
-def _sub(a, b):
-    return (a[0] - b[0], a[1] - b[1], a[2] - b[2])
-
-
-def _mid(a, b):
-    return (0.5 * (a[0] + b[0]), 0.5 * (a[1] + b[1]), 0.5 * (a[2] + b[2]))
-
-
-def _cross(a, b):
-    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
-
-
-def _dot(a, b):
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
-
-
-def _unit(a):
-    n = math.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
-    return (a[0] / n, a[1] / n, a[2] / n)
-
-
-def _scale(a, s):
-    return (a[0] * s, a[1] * s, a[2] * s)
-
-
-def _frame(primary, secondary, order):
-    """Columns (x, y, z) of frame_from_axes(primary, secondary, order) as tuples."""
-    e_i = _unit(primary)
-    d = _dot(secondary, e_i)
-    e_j = _unit((secondary[0] - d * e_i[0], secondary[1] - d * e_i[1], secondary[2] - d * e_i[2]))
-    if order == "zx":  # z = e_i, x = e_j, y = z × x
-        return (e_j, _cross(e_i, e_j), e_i)
-    if order == "yz":  # y = e_i, z = e_j, x = y × z
-        return (_cross(e_i, e_j), e_i, e_j)
-    if order == "xz":  # x = e_i, z = e_j, y = z × x
-        return (e_i, _cross(e_j, e_i), e_j)
-    raise ValueError(order)  # pragma: no cover
-
-
-def _mat(cols):
-    """Row-major 3×3 from columns."""
-    return ((cols[0][0], cols[1][0], cols[2][0]), (cols[0][1], cols[1][1], cols[2][1]), (cols[0][2], cols[1][2], cols[2][2]))
-
-
-def _mm(A, B):
-    (a00, a01, a02), (a10, a11, a12), (a20, a21, a22) = A
-    (b00, b01, b02), (b10, b11, b12), (b20, b21, b22) = B
-    return ((a00 * b00 + a01 * b10 + a02 * b20, a00 * b01 + a01 * b11 + a02 * b21, a00 * b02 + a01 * b12 + a02 * b22),
-            (a10 * b00 + a11 * b10 + a12 * b20, a10 * b01 + a11 * b11 + a12 * b21, a10 * b02 + a11 * b12 + a12 * b22),
-            (a20 * b00 + a21 * b10 + a22 * b20, a20 * b01 + a21 * b11 + a22 * b21, a20 * b02 + a21 * b12 + a22 * b22))
-
-
-def _tr(A):
-    return ((A[0][0], A[1][0], A[2][0]), (A[0][1], A[1][1], A[2][1]), (A[0][2], A[1][2], A[2][2]))
-
-
-def _mtm(A, B):
-    """Aᵀ B."""
-    return _mm(_tr(A), B)
-
-
-def _mv(A, v):
-    return (A[0][0] * v[0] + A[0][1] * v[1] + A[0][2] * v[2], A[1][0] * v[0] + A[1][1] * v[1] + A[1][2] * v[2],
-            A[2][0] * v[0] + A[2][1] * v[1] + A[2][2] * v[2])
-
-
-def _mtv(A, v):
-    return (A[0][0] * v[0] + A[1][0] * v[1] + A[2][0] * v[2], A[0][1] * v[0] + A[1][1] * v[1] + A[2][1] * v[2],
-            A[0][2] * v[0] + A[1][2] * v[1] + A[2][2] * v[2])
-
-
-def _t(M):
-    return tuple(tuple(float(x) for x in row) for row in np.asarray(M))
-
-
-def _v(v):
-    return tuple(float(x) for x in np.asarray(v))
-
-
-def _quat(R):
-    """(x, y, z, w) of a rotation matrix (row-major tuples), Shepperd's method."""
-    tr = R[0][0] + R[1][1] + R[2][2]
-    if tr > 0:
-        s = math.sqrt(tr + 1.0) * 2
-        return ((R[2][1] - R[1][2]) / s, (R[0][2] - R[2][0]) / s, (R[1][0] - R[0][1]) / s, 0.25 * s)
-    if R[0][0] > R[1][1] and R[0][0] > R[2][2]:
-        s = math.sqrt(1.0 + R[0][0] - R[1][1] - R[2][2]) * 2
-        return (0.25 * s, (R[0][1] + R[1][0]) / s, (R[0][2] + R[2][0]) / s, (R[2][1] - R[1][2]) / s)
-    if R[1][1] > R[2][2]:
-        s = math.sqrt(1.0 + R[1][1] - R[0][0] - R[2][2]) * 2
-        return ((R[0][1] + R[1][0]) / s, 0.25 * s, (R[1][2] + R[2][1]) / s, (R[0][2] - R[2][0]) / s)
-    s = math.sqrt(1.0 + R[2][2] - R[0][0] - R[1][1]) * 2
-    return ((R[0][2] + R[2][0]) / s, (R[1][2] + R[2][1]) / s, 0.25 * s, (R[1][0] - R[0][1]) / s)
-
 
 def pack_chain_constants(subject, lig_rot: np.ndarray, patella_branch: int) -> np.ndarray:
     """The flat constant vector ``P`` of :mod:`lowlimb._rtkernels` for a subject."""

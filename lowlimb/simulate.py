@@ -378,8 +378,6 @@ def virtual_subject(*, seed: int = 0, side: str = "right", sex: str = "male", ma
     """A known subject that differs from the generic one: its own segment proportions
     (anisotropic per-segment scaling of TLEM's landmarks), its own hip joint centre and its
     own crossed four-bar (the generic one perturbed and re-scaled).  Returns a Subject."""
-    from dataclasses import replace
-
     from .fourbar import FourBar
     from .subject import generic, generic_tibia_reference, make_subject
 
@@ -553,8 +551,8 @@ def truth_estimate(sim: SimulatedTrial, model, muscle_set, *, criterion: str = "
       external wrench, gravity and the d'Alembert loads of tibia and foot from the true
       motion (:func:`_true_rates`), solved by :func:`lowlimb.knee.solve_knee`.
     """
-    from .estimation import GRAVITY, TrialEstimate
-    from .knee import knee_geometry, ligament_unit_load, solve_knee, unit_loads_exact
+    from .estimation import TrialEstimate
+    from .knee import knee_forces_exact
     from .muscles import path_state
 
     if not model.floating:
@@ -566,9 +564,6 @@ def truth_estimate(sim: SimulatedTrial, model, muscle_set, *, criterion: str = "
     ydot, yddot = _true_rates(sim)
     data = create_data(model)
     pm, pd = model.pin_model, data.pin_data
-    subj = model.subject
-    ref = subj.knee.plane_M_tibia_ref
-    masses = {s: (subj.segments[s].mass_kg, subj.segments[s].com_m) for s in ("tibia", "foot")}
     f, mo, pt = (np.asarray(a, float) for a in (tr.force_n, tr.moment_nm, tr.point_m))
     n = tr.n_frames
     acl, pcl, contact, tpl, mres = (np.zeros(n) for _ in range(5))
@@ -580,33 +575,9 @@ def truth_estimate(sim: SimulatedTrial, model, muscle_set, *, criterion: str = "
         st = path_state(model, muscle_set, data, q)
         pin.forwardKinematics(pm, pd, q, v, a)
         pin.updateFramePlacements(pm, pd)
-        Fu, Mu, pmu = unit_loads_exact(model, muscle_set, data, st)
-        fl, ml, mlp = ligament_unit_load(model, data)
-        oMt = pd.oMf[model.frame_id["tibia"]]
-        wRc = oMt.rotation @ ref.rotation.T
-        wOc = oMt.translation - wRc @ ref.translation_m
-        Rt = wRc.T
         F = F_all[i]
-        t_pl = -float(F @ pmu) / mlp
-        force = F @ Fu + t_pl * fl
-        moment = F @ Mu + t_pl * ml
-        fe = Rt @ f[i]
-        force += fe
-        moment += Rt @ mo[i] + np.cross(Rt @ (pt[i] - wOc), fe)
-        for seg in ("tibia", "foot"):
-            mass, com = masses[seg]
-            c_w = pd.oMf[model.frame_id[seg]].act(com)
-            W = Rt @ (mass * GRAVITY)
-            force += W
-            moment += np.cross(Rt @ (c_w - wOc), W)
-        for jn in ("knee_acl_tibia", "ankle"):
-            j = model.joint_id[jn]
-            inertia = pm.inertias[j]
-            hw = pd.oMi[j].act(inertia * pd.a[j] + pd.v[j].cross(inertia * pd.v[j]))
-            fw, mw = -hw.linear, -hw.angular
-            force += Rt @ fw
-            moment += Rt @ (mw - np.cross(wOc, fw))
-        kf = solve_knee(knee_geometry(subj, float(sim.y[i, 3])), force, moment, t_pl)
+        kf = knee_forces_exact(model, muscle_set, data, st, F, f[i], mo[i], pt[i], phi=float(sim.y[i, 3]), inertia=True)
+        t_pl = kf.patellar_ligament_n
         if not kf.admissible:
             status[i] = "no_tension_only_solution"
         acl[i], pcl[i], contact[i], tpl[i], mres[i] = kf.acl_n, kf.pcl_n, kf.contact_n, t_pl, kf.moment_residual_nm
