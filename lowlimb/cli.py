@@ -177,8 +177,13 @@ def cmd_estimate(args) -> int:
         res = run_fdm(h.model, h.muscle_set, tr, window=args.window)
     el = time.perf_counter() - t0
     res.write_csv(args.out)
-    ok = int(np.sum(res.status == "ok"))
-    print(f"{args.model}: {res.n_frames} frames ({ok} ok) in {el:.2f} s → {args.out}")
+    names, counts = np.unique(res.status, return_counts=True)
+    summary = ", ".join(f"{c} {nm}" for nm, c in sorted(zip(names, counts), key=lambda x: -x[1]))
+    print(f"{args.model}: {res.n_frames} frames in {el:.2f} s → {args.out}  [{summary}]")
+    bad = int(np.sum(res.status == "implausible_landmarks"))
+    if bad > res.n_frames // 2:
+        print(f"warning: {bad} of {res.n_frames} frames have landmark distances that differ from the subject's by "
+              "more than 25 mm — is the trial of this subject, and are the markers mapped right?", file=sys.stderr)
     return 0
 
 
@@ -384,8 +389,16 @@ def cmd_simulate(args) -> int:
         from .simulate import with_clusters
 
         tr = with_clusters(model, tr, sim.q)
+    if args.drift_mm > 0:
+        from .simulate import add_soft_tissue_artifact
+
+        tr = add_soft_tissue_artifact(tr, sim, amplitude_m=args.drift_mm * 1e-3, seed=args.seed)
     if args.noise_mm > 0:
         tr = add_landmark_noise(tr, args.noise_mm * 1e-3, seed=args.seed)
+    if args.dropout > 0:
+        from .simulate import add_dropouts
+
+        tr = add_dropouts(tr, fraction=args.dropout, seed=args.seed)
     tr = lab(tr, movement=True)
     from .emg import simulated_emg
     from .muscles import build_muscles
@@ -395,7 +408,8 @@ def cmd_simulate(args) -> int:
     truth = truth_estimate(sim, model, ms)
     syn = simulated_emg(sim, model, ms, forces_n=truth.forces_n, seed=args.seed) if args.emg else None
     name = args.name or args.kind
-    files = write_simulated(sim, out, name=name, truth=truth, emg=syn, trial=tr, truth_file=f"{name}_truth.csv")
+    files = write_simulated(sim, out, name=name, truth=truth, emg=syn, trial=tr,
+                            truth_file=f"{args.name}_truth.csv" if args.name else "truth.csv")
     print(f"wrote {', '.join(Path(f).name for f in files)} ({tr.n_frames} frames) to {out}")
     return 0
 
@@ -493,8 +507,11 @@ def build_parser() -> argparse.ArgumentParser:
     sm.add_argument("--rate-hz", type=float, default=100.0)
     sm.add_argument("--resist-nm", type=float, default=20.0)
     sm.add_argument("--noise-mm", type=float, default=0.0)
+    sm.add_argument("--drift-mm", type=float, default=0.0, help="soft-tissue-like marker drift amplitude")
+    sm.add_argument("--dropout", type=float, default=0.0, help="fraction of marker samples lost in 5-frame gaps")
     sm.add_argument("--emg", action="store_true", help="add synthetic EMG (VL, VM, BF, GAS) from min Σσ³ truth forces")
-    sm.add_argument("--name", help="file stem (default: the kind); truth goes to <name>_truth.csv")
+    sm.add_argument("--name", help="file stem (default: the kind); with it the truth goes to <name>_truth.csv, "
+                    "else truth.csv")
     sm.add_argument("--marker-set", help="write lab marker names of this marker map (e.g. cluster_lower_body: "
                     "clusters in every trial, anatomical landmarks in the static trial only)")
     sm.add_argument("--out", required=True)

@@ -27,7 +27,8 @@ from .landmarks import LANDMARKS
 from .model import closure_q, coupling, create_data, inverse_dynamics
 from .trial import Trial
 
-__all__ = ["landmarks_at", "squat", "robot_knee_exercise", "SimulatedTrial", "HAT_FRACTION", "add_landmark_noise"]
+__all__ = ["landmarks_at", "squat", "robot_knee_exercise", "SimulatedTrial", "HAT_FRACTION", "add_landmark_noise",
+           "add_soft_tissue_artifact", "add_dropouts"]
 
 #: Mass fraction of trunk + head + arms (Dumas 2007 totals: 1 − 2 × (thigh + leg + foot)).
 HAT_FRACTION = {"male": 1.0 - 2 * (0.123 + 0.048 + 0.012), "female": 1.0 - 2 * (0.146 + 0.045 + 0.010)}
@@ -45,6 +46,10 @@ class SimulatedTrial:
     base_q : (n, 7) float — the true pelvis pose
     tau_knee_nm : (n,) float — the true τ_Mus on the knee (with inertia)
     tau_inertia_nm : (n,) float — the true τ_I on the knee
+    q : (n, nq) float — the closed configurations
+    sensor : dict or None — robot trials: the 6-axis sensor's own readings
+        (``force_n``, ``moment_nm`` in the sensor frame, the load ON the sensor; the
+        sensor's pose ``world_R_sensor``, ``world_p_sensor_m``)
     """
 
     trial: Trial
@@ -53,6 +58,7 @@ class SimulatedTrial:
     tau_knee_nm: np.ndarray
     tau_inertia_nm: np.ndarray
     q: np.ndarray = None
+    sensor: dict = None
 
 
 def landmarks_at(model, data, q: np.ndarray) -> np.ndarray:
@@ -72,6 +78,48 @@ def add_landmark_noise(trial: Trial, noise_m: float, *, seed: int = 0) -> Trial:
 
     rng = np.random.default_rng(seed)
     lm = np.array(trial.landmarks_m) + rng.normal(0.0, noise_m, np.shape(trial.landmarks_m))
+    return replace(trial, landmarks_m=lm)
+
+
+def add_soft_tissue_artifact(trial: Trial, sim: "SimulatedTrial", *, amplitude_m: float = 0.005, seed: int = 0) -> Trial:
+    """Soft-tissue-like drift: each marker moves on its segment, smoothly and in step with the
+    knee and hip angles (skin sliding over bone), by up to ``amplitude_m``.
+
+    The artefact of marker k is ``amplitude · (a_k sin φ + b_k (1 − cos φ) + c_k sin h)`` with
+    φ the knee and h the hip flexion and random unit directions a_k, b_k, c_k (fixed seed),
+    scaled so that its largest excursion over the trial is ``amplitude_m``.
+    """
+    from dataclasses import replace
+
+    rng = np.random.default_rng(seed)
+    lm = np.array(trial.landmarks_m, dtype=float)
+    n, k, _ = lm.shape
+    phi, hip = sim.y[:, 3], sim.y[:, 0]
+    basis = np.stack([np.sin(phi), 1.0 - np.cos(phi), np.sin(hip)], axis=1)  # (n, 3)
+    dirs = rng.normal(size=(k, 3, 3))
+    dirs /= np.linalg.norm(dirs, axis=2, keepdims=True)
+    art = np.einsum("nb,kbi->nki", basis, dirs)
+    peak = np.max(np.linalg.norm(art, axis=2))
+    if peak > 0:
+        art *= amplitude_m / peak
+    return replace(trial, landmarks_m=lm + art)
+
+
+def add_dropouts(trial: Trial, *, fraction: float = 0.02, gap_frames: int = 5, seed: int = 0) -> Trial:
+    """Marker dropouts: gaps of ``gap_frames`` frames (NaN) at random markers and times, about
+    ``fraction`` of all marker samples."""
+    from dataclasses import replace
+
+    if not 0.0 <= fraction < 1.0 or gap_frames < 1:
+        raise InputError(f"add_dropouts: need 0 ≤ fraction < 1 and gap_frames ≥ 1 (got {fraction}, {gap_frames})")
+    rng = np.random.default_rng(seed)
+    lm = np.array(trial.landmarks_m, dtype=float)
+    n, k, _ = lm.shape
+    n_gaps = int(round(fraction * n * k / gap_frames))
+    for _ in range(n_gaps):
+        j = int(rng.integers(k))
+        i = int(rng.integers(max(1, n - gap_frames)))
+        lm[i : i + gap_frames, j] = np.nan
     return replace(trial, landmarks_m=lm)
 
 
@@ -241,6 +289,7 @@ def robot_knee_exercise(
     tau_i = np.zeros(n)
     kidx = model.knee_index
     qs = np.zeros((n, model.nq))
+    sR = np.zeros((n, 3, 3))
     for i in range(n):
         q = closure_q(model, data, Y[i], base_q=base).copy()
         qs[i] = q
@@ -269,17 +318,28 @@ def robot_knee_exercise(
         fmag = (tau_id[kidx] - tau_mus[i]) / per_n
         force[i] = fmag * u
         point[i] = P
+        sR[i] = pd.oMf[model.frame_id["foot"]].rotation
         g = pin.computeGeneralizedGravity(pm, pd, q)
         tau_k[i] = tau_mus[i]
         tau_i[i] = -(tau_id - S.T @ g)[kidx]
         lm[i] = landmarks_at(model, data, q)
+    # what the robot's 6-axis sensor (fixed to the foot plate, axes of the foot) reads: the
+    # load ON the sensor, in its own frame; the trial's wrench on the foot comes back from it
+    # through the same conversion a lab uses (lowlimb.trial.wrench_from_sensor)
+    from .trial import wrench_from_sensor
+
+    sensor_f = -np.einsum("nji,nj->ni", sR, force)
+    sensor_m = -np.einsum("nji,nj->ni", sR, moment)
+    wr = wrench_from_sensor(sensor_f, sensor_m, sR, point)
     trial = Trial(
-        time_s=t, rate_hz=rate_hz, landmark_names=LANDMARKS, landmarks_m=lm, force_n=force, moment_nm=moment,
-        point_m=point, metadata={"kind": "robot_knee_exercise", "resist_nm": resist_nm, "period_s": period_s,
-                                 "subject": model.subject.name, "side": model.subject.side},
+        time_s=t, rate_hz=rate_hz, landmark_names=LANDMARKS, landmarks_m=lm, force_n=wr.force_n, moment_nm=wr.moment_nm,
+        point_m=wr.point_m, metadata={"kind": "robot_knee_exercise", "resist_nm": resist_nm, "period_s": period_s,
+                                      "subject": model.subject.name, "side": model.subject.side,
+                                      "wrench": "6-axis sensor on the foot plate (see SimulatedTrial.sensor)"},
     )
     base_q = np.tile(base, (n, 1))
-    return SimulatedTrial(trial, Y, base_q, tau_k, tau_i, qs)
+    sensor = {"force_n": sensor_f, "moment_nm": sensor_m, "world_R_sensor": sR, "world_p_sensor_m": point}
+    return SimulatedTrial(trial, Y, base_q, tau_k, tau_i, qs, sensor)
 
 
 # --------------------------------------------------------------------------------------

@@ -405,7 +405,7 @@ def build_tables(model, muscle_set, workspace: Workspace | None = None, *, progr
             vals[idx + (slice(None), slice(4, 7))] = Mo[mus]
             vals[idx + (slice(None), 7)] = pm[mus]
             done += 1
-            if progress and (done % 200 == 0 or done == total):
+            if progress and (done % max(1, total // 50) == 0 or done == total):
                 _progress(done, total, t0)
         groups.append(_make_group(key, mus, axes, vals, N_MUSCLE_FEATURES))
     knee_axis = ws.axis("knee_flexion")

@@ -171,7 +171,7 @@ def test_no_quasi_static_warning_for_the_4s_squat_but_one_for_a_1s_squat(cli_env
     rc, _ = _estimate(tmp_path_factory, files["npz"], "sgm")
     captured = capsys.readouterr()
     assert rc == 0 and "warning" not in captured.err
-    assert "sgm: 201 frames (201 ok)" in captured.out
+    assert "sgm: 201 frames" in captured.out and "[201 ok]" in captured.out
     fast = SIM.squat(floating_model, load_kg=6.0, cycles=1, period_s=1.0, rate_hz=50.0)
     (path,) = write_trial(fast.trial, tmp_path_factory.mktemp("fast") / "fast.npz")
     rc, _ = _estimate(tmp_path_factory, path, "sgm")

@@ -292,3 +292,31 @@ def test_simulators_reject_bad_arguments(generic_model, floating_model):
         SIM.squat(floating_model, rate_hz=0.0)
     with pytest.raises(InputError, match=r"robot_knee_exercise\(\) needs a floating-base model"):
         SIM.robot_knee_exercise(generic_model)
+
+
+def test_robot_sensor_readings_give_back_the_trial_wrench(floating_model):
+    """The robot trial's wrench on the foot is what a lab gets from the 6-axis sensor's own
+    readings (load on the sensor, sensor frame) through trial.wrench_from_sensor."""
+    from lowlimb.trial import wrench_from_sensor
+
+    sim = SIM.robot_knee_exercise(floating_model, cycles=1, rate_hz=25)
+    s = sim.sensor
+    wr = wrench_from_sensor(s["force_n"], s["moment_nm"], s["world_R_sensor"], s["world_p_sensor_m"])
+    np.testing.assert_allclose(wr.force_n, sim.trial.force_n, atol=1e-12)
+    # the sensor frame is the foot's: the reading turns with the foot while the world force does not
+    assert np.ptp(s["force_n"][:, 0]) > 1.0
+
+
+def test_soft_tissue_artifact_and_dropouts(floating_model):
+    sim = SIM.squat(floating_model, cycles=1, rate_hz=25)
+    drift = SIM.add_soft_tissue_artifact(sim.trial, sim, amplitude_m=0.005, seed=1)
+    d = np.linalg.norm(np.asarray(drift.landmarks_m) - np.asarray(sim.trial.landmarks_m), axis=2)
+    assert abs(d.max() - 0.005) < 1e-12  # its largest excursion is the amplitude
+    assert d[0].max() < 1e-12  # no artefact at the standing start (knee and hip at 0)
+    # smooth: frame-to-frame change far below the amplitude
+    assert np.abs(np.diff(np.asarray(drift.landmarks_m) - np.asarray(sim.trial.landmarks_m), axis=0)).max() < 0.002
+    gaps = SIM.add_dropouts(sim.trial, fraction=0.05, gap_frames=4, seed=2)
+    lost = np.isnan(np.asarray(gaps.landmarks_m)[..., 0]).mean()
+    assert 0.02 < lost <= 0.05
+    with pytest.raises(InputError, match=r"0 ≤ fraction < 1"):
+        SIM.add_dropouts(sim.trial, fraction=1.5)
