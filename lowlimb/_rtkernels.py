@@ -346,50 +346,6 @@ def closure(P, phi, iq, q):
     return 0
 
 
-@njit(cache=True, error_model="numpy")
-def lookup(y, gy, gstart, gstep, gn, gstride, gndim, goff, gwidth, gdeltas, gdoff, gndelta, values, gmus, gmoff, nfeat,
-           feat, lig):
-    """Multilinear lookup of every table group.  Returns False when y is outside."""
-    ng = gndim.shape[0]
-    for g in range(ng):
-        d = gndim[g]
-        base = 0
-        wts = np.empty(d)
-        for j in range(d):
-            u = (y[gy[g, j]] - gstart[g, j]) / gstep[g, j]
-            if not (u >= -1e-9 and u <= gn[g, j] - 1 + 1e-9):  # also False for NaN
-                return False
-            i = int(math.floor(u))
-            if i > gn[g, j] - 2:
-                i = max(gn[g, j] - 2, 0)
-            if i < 0:
-                i = 0
-            base += i * gstride[g, j]
-            wts[j] = u - i
-        width = gwidth[g]
-        acc = np.zeros(width)
-        nc = gndelta[g]
-        for c in range(nc):
-            w = 1.0
-            for j in range(d):
-                bit = (c >> (d - 1 - j)) & 1
-                w *= wts[j] if bit == 1 else 1.0 - wts[j]
-            row = goff[g] + (base + gdeltas[gdoff[g] + c]) * width
-            for k in range(width):
-                acc[k] += w * values[row + k]
-        if g == ng - 1:  # the ligament group
-            for k in range(width):
-                lig[k] = acc[k]
-        else:
-            m0 = gmoff[g]
-            nm = width // nfeat
-            for i in range(nm):
-                mi = gmus[m0 + i]
-                for k in range(nfeat):
-                    feat[mi, k] = acc[i * nfeat + k]
-    return True
-
-
 # --- packed table-group metadata (one row per group) --------------------------------
 _GI_NDIM, _GI_OFF, _GI_WIDTH, _GI_DOFF, _GI_NDELTA, _GI_MOFF, _GI_Y, _GI_N, _GI_STRIDE = 0, 1, 2, 3, 4, 5, 6, 10, 14
 GI_COLS = 18
@@ -399,8 +355,8 @@ GF_COLS = 8
 
 @njit(cache=True, error_model="numpy")
 def lookup_packed(y, gint, gfloat, gdeltas, values, gmus, nfeat, feat, lig):
-    """:func:`lookup` with the group metadata packed in two arrays (fewer arguments to
-    unbox per call)."""
+    """Multilinear lookup of every table group (the group metadata packed in two arrays:
+    fewer arguments to unbox per call).  Returns False when y is outside the workspace."""
     ng = gint.shape[0]
     wts = np.empty(4)
     for g in range(ng):
@@ -669,43 +625,6 @@ def knee_solve(P, Q, phi, force, moment):
 
 
 @njit(cache=True, error_model="numpy")
-def batch_front(lm, P, ia, ib, ref, tol, gint, gfloat, gdeltas, values, gmus, ys, femR, femp, feat, lig, status):
-    """:func:`front` over frames for the vectorised run (no closure: the run's generalized
-    forces are virtual work about the ICR).  ``status`` as :func:`front`'s codes."""
-    nf = lm.shape[0]
-    pelR = np.empty((3, 3))
-    pelp = np.empty(3)
-    for fr in range(nf):
-        ok = True
-        for i in range(lm.shape[1]):
-            for k in range(3):
-                if not math.isfinite(lm[fr, i, k]):
-                    ok = False
-        if not ok:
-            status[fr] = 4
-            continue
-        bad = False
-        for p in range(ia.shape[0]):
-            a, b = ia[p], ib[p]
-            dx = lm[fr, a, 0] - lm[fr, b, 0]
-            dy = lm[fr, a, 1] - lm[fr, b, 1]
-            dz = lm[fr, a, 2] - lm[fr, b, 2]
-            if abs(math.sqrt(dx * dx + dy * dy + dz * dz) - ref[p]) > tol:
-                bad = True
-        if bad:
-            status[fr] = 3
-            continue
-        st = coordinates(lm[fr], P, ys[fr], femR[fr], femp[fr], pelR, pelp)
-        if st != 0:
-            status[fr] = st
-            continue
-        if not lookup_packed(ys[fr], gint, gfloat, gdeltas, values, gmus, 8, feat[fr], lig[fr]):
-            status[fr] = 6
-            continue
-        status[fr] = 0
-
-
-@njit(cache=True, error_model="numpy")
 def _foot_com_coupler(Q, theta):
     v0, v1, v2 = Q[_Q_COMREL], Q[_Q_COMREL + 1], Q[_Q_COMREL + 2]
     a0, a1, a2 = Q[_Q_ANKAX], Q[_Q_ANKAX + 1], Q[_Q_ANKAX + 2]
@@ -719,8 +638,8 @@ def _foot_com_coupler(Q, theta):
 
 @njit(cache=True, error_model="numpy")
 def batch_run(lm, W, P, Q, areas, ia, ib, ref, tol, gint, gfloat, gdeltas, values, gmus, ys, F, out, status):
-    """The SGM over frames (the vectorised :meth:`Estimator.run`): :func:`batch_front`'s
-    checks, coordinates and lookup, then the knee generalized forces as virtual work about
+    """The SGM over frames (the vectorised :meth:`Estimator.run`): :func:`front`'s
+    checks, the coordinates and the table lookup, then the knee generalized forces as virtual work about
     the instantaneous centre — τ = a·Σ(c − ICR) × W + a·((P − ICR) × F_ext + M_ext), the
     quantity Pinocchio's S-mapped gravity and foot Jacobian give the step (tests compare
     them) — then :func:`distribute_fbd`.  ``status``: :func:`front`'s codes (7: no muscle

@@ -253,37 +253,37 @@ class Estimator:
         groups = list(tb.groups) + [tb.ligament]
         ng = len(groups)
         dmax = max(len(g.coords) for g in groups)
-        self._gy = np.zeros((ng, dmax), dtype=np.int64)
-        self._gstart = np.zeros((ng, dmax))
-        self._gstep = np.ones((ng, dmax))
-        self._gn = np.ones((ng, dmax), dtype=np.int64)
-        self._gstride = np.zeros((ng, dmax), dtype=np.int64)
-        self._gndim = np.zeros(ng, dtype=np.int64)
-        self._goff = np.zeros(ng, dtype=np.int64)
-        self._gwidth = np.zeros(ng, dtype=np.int64)
-        self._gdoff = np.zeros(ng, dtype=np.int64)
-        self._gndelta = np.zeros(ng, dtype=np.int64)
-        self._gmoff = np.zeros(ng, dtype=np.int64)
+        _gy = np.zeros((ng, dmax), dtype=np.int64)
+        _gstart = np.zeros((ng, dmax))
+        _gstep = np.ones((ng, dmax))
+        _gn = np.ones((ng, dmax), dtype=np.int64)
+        _gstride = np.zeros((ng, dmax), dtype=np.int64)
+        _gndim = np.zeros(ng, dtype=np.int64)
+        _goff = np.zeros(ng, dtype=np.int64)
+        _gwidth = np.zeros(ng, dtype=np.int64)
+        _gdoff = np.zeros(ng, dtype=np.int64)
+        _gndelta = np.zeros(ng, dtype=np.int64)
+        _gmoff = np.zeros(ng, dtype=np.int64)
         vals, deltas, mus = [], [], []
         off = doff = moff = 0
         for k, g in enumerate(groups):
             d = len(g.coords)
-            self._gndim[k] = d
-            self._gy[k, :d] = g.y_index
-            self._gstart[k, :d] = g.start
-            self._gstep[k, :d] = g.step
-            self._gn[k, :d] = g.n
-            self._gstride[k, :d] = g.strides
+            _gndim[k] = d
+            _gy[k, :d] = g.y_index
+            _gstart[k, :d] = g.start
+            _gstep[k, :d] = g.step
+            _gn[k, :d] = g.n
+            _gstride[k, :d] = g.strides
             dl = [0]
             for j in range(d):
                 sj = int(g.strides[j]) if int(g.n[j]) > 1 else 0
                 dl = [x for x in dl for _ in (0, 1)]
                 dl = [x + (i % 2) * sj for i, x in enumerate(dl)]
-            self._gwidth[k] = g.values.shape[1]
-            self._goff[k] = off
-            self._gdoff[k] = doff
-            self._gndelta[k] = len(dl)
-            self._gmoff[k] = moff
+            _gwidth[k] = g.values.shape[1]
+            _goff[k] = off
+            _gdoff[k] = doff
+            _gndelta[k] = len(dl)
+            _gmoff[k] = moff
             vals.append(np.ascontiguousarray(g.values).ravel())
             deltas += dl
             if k < ng - 1:
@@ -296,13 +296,13 @@ class Estimator:
         self._gmus = np.array(mus + [0], dtype=np.int64)
         gi = np.zeros((ng, K_.GI_COLS), dtype=np.int64)
         gf = np.zeros((ng, K_.GF_COLS))
-        gi[:, K_._GI_NDIM], gi[:, K_._GI_OFF], gi[:, K_._GI_WIDTH] = self._gndim, self._goff, self._gwidth
-        gi[:, K_._GI_DOFF], gi[:, K_._GI_NDELTA], gi[:, K_._GI_MOFF] = self._gdoff, self._gndelta, self._gmoff
-        gi[:, K_._GI_Y:K_._GI_Y + dmax] = self._gy
-        gi[:, K_._GI_N:K_._GI_N + dmax] = self._gn
-        gi[:, K_._GI_STRIDE:K_._GI_STRIDE + dmax] = self._gstride
-        gf[:, K_._GF_START:K_._GF_START + dmax] = self._gstart
-        gf[:, K_._GF_STEP:K_._GF_STEP + dmax] = self._gstep
+        gi[:, K_._GI_NDIM], gi[:, K_._GI_OFF], gi[:, K_._GI_WIDTH] = _gndim, _goff, _gwidth
+        gi[:, K_._GI_DOFF], gi[:, K_._GI_NDELTA], gi[:, K_._GI_MOFF] = _gdoff, _gndelta, _gmoff
+        gi[:, K_._GI_Y:K_._GI_Y + dmax] = _gy
+        gi[:, K_._GI_N:K_._GI_N + dmax] = _gn
+        gi[:, K_._GI_STRIDE:K_._GI_STRIDE + dmax] = _gstride
+        gf[:, K_._GF_START:K_._GF_START + dmax] = _gstart
+        gf[:, K_._GF_STEP:K_._GF_STEP + dmax] = _gstep
         self._gint, self._gfloat = gi, gf
         ck = self.checker
         self._ia, self._ib = np.asarray(ck.ia, dtype=np.int64), np.asarray(ck.ib, dtype=np.int64)
