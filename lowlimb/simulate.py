@@ -140,8 +140,12 @@ def squat(
     """A slow double-leg squat of the subject with ``load_kg`` carried on the trunk.
 
     Knee flexion φ(t) = φ_max (1 − cos 2πt/T)/2; ankle dorsiflexion 0.35 φ; hip flexion
-    chosen so that the trunk leans forward by 0.25 φ; the pelvis follows from the foot
-    being fixed on the ground.
+    h(φ) chosen so that the half-body's centre of mass stays above where it is when standing
+    (balance over the mid-foot: solved on a grid of φ, fitted by a 7th-degree polynomial
+    with h(0) = 0, so ḣ and ḧ are analytic); the pelvis follows from the foot being fixed
+    on the ground.  The trunk, head and arms (HAT, Dumas totals) plus the load are a point
+    mass ``hat_com_above_pelvis_m`` above the pelvis origin, half of it per leg, placed
+    above this leg's hip.
     """
     if not model.floating:
         raise InputError("squat() needs a floating-base model: load_model(..., floating=True)")
@@ -157,7 +161,53 @@ def squat(
     phi = phi_max * (1 - np.cos(w * t)) / 2
     dphi = phi_max * w * np.sin(w * t) / 2
     ddphi = phi_max * w * w * np.cos(w * t) / 2
-    ank, lean = 0.35, 0.25
+    ank = 0.35
+    # foot fixed in the world: world_M_foot = constant (from the standing pose)
+    q0 = closure_q(model, data, np.zeros(5), base_q=_pose_q(_RX90, np.zeros(3))).copy()
+    pin.forwardKinematics(pm, pd, q0)
+    foot_fid = model.frame_id["foot"]
+    w_M_foot = pin.updateFramePlacement(pm, pd, foot_fid).copy()
+    heel = pin.updateFramePlacement(pm, pd, model.frame_id["site_HEEL"]).translation.copy()
+    w_M_foot.translation = w_M_foot.translation + np.array([0.0, 0.0, -heel[2]])  # heel on the floor
+    # HAT + load: a point mass on the pelvis, half per leg, above the hip of this leg (so the
+    # half-body carries no frontal-plane moment the other leg would take in a real squat)
+    hat = 0.5 * (HAT_FRACTION[subj.sex] * subj.mass_kg + load_kg)
+    sim_model = pm.copy()
+    hat_c = np.array([0.0, hat_com_above_pelvis_m, subj.hjc_in_pelvis_m[2]])
+    sim_model.inertias[1] = sim_model.inertias[1] + pin.Inertia(hat, hat_c, np.eye(3) * hat * 0.02)
+    sim_data = sim_model.createData()
+
+    def pose(y):
+        qq = closure_q(model, data, y, base_q=_pose_q(np.eye(3), np.zeros(3))).copy()
+        pin.forwardKinematics(pm, pd, qq)
+        w_M_p = w_M_foot * pin.updateFramePlacement(pm, pd, foot_fid).inverse()
+        return closure_q(model, data, y, base_q=_pose_q(w_M_p.rotation, w_M_p.translation)).copy()
+
+    def com_x(y):
+        return float(pin.centerOfMass(sim_model, sim_data, pose(y))[0])
+
+    # balance: the hip flexes so that the half-body's centre of mass stays above where it
+    # is when standing (slow squats keep the CoM over the mid-foot); solved on a grid of φ
+    # and fitted with a polynomial so that ḣ and ḧ are analytic
+    from scipy.optimize import brentq
+
+    x0 = com_x(np.zeros(5))
+    grid = np.linspace(0.0, phi_max, 31)
+    hips = []
+    for p_ in grid:
+        y_ = np.array([0.0, 0.0, 0.0, p_, ank * p_])
+
+        def err(h):
+            y_[0] = h
+            return com_x(y_) - x0
+
+        hips.append(brentq(err, -0.5, 2.6, xtol=1e-12) if p_ > 0 else 0.0)
+    # h(φ) = Σ_{k=1..7} c_k φ^k: h(0) = 0 exactly (standing straight)
+    V = np.stack([grid**k for k in range(1, 8)], axis=1)
+    coef = np.concatenate([[0.0], np.linalg.lstsq(V, np.asarray(hips), rcond=None)[0]])
+    d1 = np.polynomial.polynomial.polyder(coef)
+    d2 = np.polynomial.polynomial.polyder(d1)
+    pv = np.polynomial.polynomial.polyval
     # y(t) and its derivatives (analytic)
     Y = np.zeros((n, 5))
     Yd = np.zeros((n, 5))
@@ -165,23 +215,9 @@ def squat(
     for arr, src in ((Y, phi), (Yd, dphi), (Ydd, ddphi)):
         arr[:, 3] = src
         arr[:, 4] = ank * src
-        arr[:, 0] = (1.0 - ank + lean) * src  # hip flexion keeps the trunk leaning by `lean`·φ
-    # foot fixed in the world: world_M_foot = constant (from the standing pose)
-    q0 = closure_q(model, data, np.zeros(5), base_q=_pose_q(_RX90, np.zeros(3))).copy()
-    pin.forwardKinematics(pm, pd, q0)
-    foot_fid = model.frame_id["foot"]
-    w_M_foot = pin.updateFramePlacement(pm, pd, foot_fid).copy()
-    heel = pin.updateFramePlacement(pm, pd, model.frame_id["site_HEEL"]).translation.copy()
-    # put the heel at floor level (world z = 0)
-    shift = np.array([0.0, 0.0, -heel[2] + 0.0])
-    w_M_foot.translation = w_M_foot.translation + shift
-    # HAT + load: a point mass on the pelvis, half per leg
-    hat = 0.5 * (HAT_FRACTION[subj.sex] * subj.mass_kg + load_kg)
-    sim_model = pm.copy()
-    root = 1
-    hat_inertia = pin.Inertia(hat, np.array([0.0, hat_com_above_pelvis_m, 0.0]), np.eye(3) * hat * 0.02)
-    sim_model.inertias[root] = sim_model.inertias[root] + hat_inertia
-    sim_data = sim_model.createData()
+    Y[:, 0] = pv(phi, coef)
+    Yd[:, 0] = pv(phi, d1) * dphi
+    Ydd[:, 0] = pv(phi, d2) * dphi**2 + pv(phi, d1) * ddphi
     base_q = np.zeros((n, 7))
     qs = np.zeros((n, model.nq))
     for i in range(n):

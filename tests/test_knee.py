@@ -53,7 +53,7 @@ SETTINGS = settings(max_examples=60, deadline=None)
 def _workspace(step_deg):
     """The squat's and the robot's range; hip, knee and ankle steps ∝ step_deg."""
     return T.Workspace.from_degrees(
-        hip_flexion=(-10, 90, step_deg), hip_adduction=(-1, 1, 2), hip_rotation=(-1, 1, 2),
+        hip_flexion=(-10, 110, step_deg), hip_adduction=(-1, 1, 2), hip_rotation=(-1, 1, 2),
         knee_flexion=(0, 90, step_deg / 2), ankle_flexion=(0, 35, step_deg / 2),
     )
 

@@ -80,7 +80,8 @@ def _com(model, data, q, base_q, hat_kg):
     """Half-body centre of mass: the leg (Pinocchio) and the HAT + load point on the pelvis."""
     c_leg = pin.centerOfMass(model.pin_model, data.pin_data, q)
     m_leg = sum(model.pin_model.inertias[j].mass for j in range(1, model.pin_model.njoints))
-    c_hat = pin.XYZQUATToSE3(base_q).act(np.array([0.0, HAT_COM_ABOVE_PELVIS_M, 0.0]))
+    hip_z = model.subject.hjc_in_pelvis_m[2]  # squat() puts each leg's HAT share above its hip
+    c_hat = pin.XYZQUATToSE3(base_q).act(np.array([0.0, HAT_COM_ABOVE_PELVIS_M, hip_z]))
     return (m_leg * c_leg + hat_kg * c_hat) / (m_leg + hat_kg), m_leg + hat_kg
 
 
@@ -118,7 +119,13 @@ def test_squat_follows_its_prescribed_kinematics(floating_model, squats):
     phi = 90 * DEG * (1 - np.cos(2 * math.pi * t / 4.0)) / 2
     np.testing.assert_allclose(sim.y[:, 3], phi, atol=1e-15)
     np.testing.assert_allclose(sim.y[:, 4], 0.35 * phi, atol=1e-15)
-    np.testing.assert_allclose(sim.y[:, 0], (1 - 0.35 + 0.25) * phi, atol=1e-15)
+    # hip flexion balances the half-body: its centre of mass stays where it is when standing
+    assert sim.y[0, 0] == 0.0 and sim.y[:, 0].max() > sim.y[:, 3].max()  # the trunk leans forward
+    data = M.create_data(floating_model)
+    hat = _hat_mass(floating_model, LOAD_KG)
+    x0 = _com(floating_model, data, sim.q[0], sim.base_q[0], hat)[0][0]
+    for i in range(0, len(t), 10):
+        assert abs(_com(floating_model, data, sim.q[i], sim.base_q[i], hat)[0][0] - x0) < 2e-4, i
     assert np.abs(sim.y[:, 1:3]).max() == 0.0
     lm = np.array(sim.trial.landmarks_m)
     # the foot does not move, the heel is on the floor (z = 0), the pelvis goes down
