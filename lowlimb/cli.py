@@ -121,7 +121,7 @@ def cmd_muscles(args) -> int:
         with open(args.csv, "w", encoding="utf-8") as fh:
             fh.write("knee_deg,muscle,moment_arm_m,length_m\n")
             for kd, name, c, length in rows:
-                fh.write(f"{kd:g},{name},{c!r},{length!r}\n")
+                fh.write(f"{float(kd):g},{name},{float(c)!r},{float(length)!r}\n")
         print(f"wrote {len(rows)} rows to {args.csv}")
     else:
         _print_moment_arm_table(ms.names, knee, np.array([r[2] for r in rows]).reshape(len(knee), -1))
@@ -152,8 +152,9 @@ def cmd_tables(args) -> int:
     save_tables(t, out)
     print(f"tables: {t.n_values} values ({sum(g.values.nbytes for g in t.groups) / 1e6:.2f} MB) for "
           f"{t.n_muscles} muscles, built in {time.perf_counter() - t0:.1f} s → {out}")
-    if args.subject != "generic" and out.parent == Path(args.subject):
-        print("note: a bundle's manifest lists file hashes; rerun `lowlimb calibrate` to re-sign it")
+    if args.subject != "generic" and out.parent == Path(args.subject) and (Path(args.subject) / "manifest.json").exists():
+        print("note: this bundle's manifest lists file hashes, which no longer match tables.npz; "
+              "rerun `lowlimb calibrate` to write a consistent bundle")
     return 0
 
 
