@@ -26,7 +26,7 @@ import pinocchio as pin
 from . import fourbar as fbk
 from .distribution import distribute_qp
 from .errors import ConvergenceError, InputError, LowLimbError
-from .kinematics import LandmarkChecker, coordinates_from_landmarks, frame_offsets
+from .kinematics import LandmarkChecker, coordinates_from_landmarks
 from .knee import knee_forces_exact
 from .landmarks import LANDMARKS
 from .model import closure_q, coupling, create_data, inverse_dynamics
@@ -193,55 +193,31 @@ class Estimator:
         self.tables = tables
         self.data = create_data(model)
         self.checker = LandmarkChecker(model, tolerance_m=landmark_tolerance_m)
-        self._offsets = frame_offsets(model.subject)
         self.n_muscles = len(muscle_set.muscles)
         self.areas = muscle_set.areas_m2
         subj = model.subject
-        self._foot_joint = model.pin_model.frames[model.frame_id["foot"]].parentJoint
-        self._tibia_fid = model.frame_id["tibia"]
-        self._ref = subj.knee.plane_M_tibia_ref
-        self._phi_range = (tables.workspace.limits["knee_flexion"][0], tables.workspace.limits["knee_flexion"][1])
-        self._masses = {
-            "tibia": (subj.segments["tibia"].mass_kg, subj.segments["tibia"].com_m),
-            "foot": (subj.segments["foot"].mass_kg, subj.segments["foot"].com_m),
-        }
+        pm = model.pin_model
+        self._foot_joint = pm.frames[model.frame_id["foot"]].parentJoint
+        jt = pm.frames[model.frame_id["tibia"]]
+        self._tib_joint, self._tib_place = jt.parentJoint, jt.placement
         from .realtime import FastChain
 
         self._chain = FastChain(model)
+        # constants of the free-body diagram (coupler frame of the tibia)
         ref = subj.knee.plane_M_tibia_ref
+        ank = subj.ankle
         self._refR, self._refp = ref.rotation, ref.translation_m
-        self._tib_com_c = ref.act(subj.segments["tibia"].com_m).tolist()
+        self._tib_com_c = ref.act(subj.segments["tibia"].com_m)
         self._mt = subj.segments["tibia"].mass_kg
         self._mf = subj.segments["foot"].mass_kg
-        ank = subj.ankle
-        self._F0R = ank.tibia_M_foot_ref.rotation
-        self._a_loc = self._F0R.T @ ank.axis_tibia
+        F0R = ank.tibia_M_foot_ref.rotation
+        ajc_in_foot = ank.tibia_M_foot_ref.inverse().act(ank.point_tibia_m)
         self._ajc = ank.point_tibia_m
-        self._ajc_in_foot = ank.tibia_M_foot_ref.inverse().act(ank.point_tibia_m)
-        self._com_f = subj.segments["foot"].com_m
-        self._com_rel = self._F0R @ (self._com_f - self._ajc_in_foot)
+        self._com_rel = F0R @ (subj.segments["foot"].com_m - ajc_in_foot)  # foot CoM − AJC, tibia frame
         self._ank_axis = ank.axis_tibia / np.linalg.norm(ank.axis_tibia)
-        self._com_rel_t = self._com_rel.tolist()
-        self._ank_axis_t = self._ank_axis.tolist()
-        self._ajc_t = self._ajc.tolist()
-        self._refR_t = self._refR.tolist()
-        self._refp_t = self._refp.tolist()
         ey = ref.rotation[:, 1]
-        self._normal = tuple(float(x) for x in (-ey[:2] / np.linalg.norm(ey[:2])))
-        kv = model.knee_v
-        self._kv = kv
-        self._A = np.zeros((len(kv), len(kv)))
-        self._A[-1, 0] = self._A[-1, 1] = 1.0
-        self._rhs = np.zeros(len(kv))
-        self._rhs[-1] = 1.0
-        self._cons = []
-        k = 0
-        for c, cd in zip(model.closures, self.data.constraint_data):
-            rows = np.array(c.rows, dtype=np.intp)
-            self._cons.append((c.constraint, cd, slice(k, k + len(rows)), np.ix_(rows, kv)))
-            k += len(rows)
-        jt = model.pin_model.frames[self._tibia_fid]
-        self._tib_joint, self._tib_place = jt.parentJoint, jt.placement
+        self._normal = -ey[:2] / np.linalg.norm(ey[:2])  # contact force direction on the tibia
+        self._kv = model.knee_v
         self._setup_kernels()
 
     # ---------------------------------------------------------------------------------
