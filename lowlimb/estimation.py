@@ -226,66 +226,13 @@ class Estimator:
         from . import _rtkernels as K_
 
         model, tb = self.model, self.tables
-        groups = list(tb.groups) + [tb.ligament]
-        ng = len(groups)
-        dmax = max(len(g.coords) for g in groups)
-        _gy = np.zeros((ng, dmax), dtype=np.int64)
-        _gstart = np.zeros((ng, dmax))
-        _gstep = np.ones((ng, dmax))
-        _gn = np.ones((ng, dmax), dtype=np.int64)
-        _gstride = np.zeros((ng, dmax), dtype=np.int64)
-        _gndim = np.zeros(ng, dtype=np.int64)
-        _goff = np.zeros(ng, dtype=np.int64)
-        _gwidth = np.zeros(ng, dtype=np.int64)
-        _gdoff = np.zeros(ng, dtype=np.int64)
-        _gndelta = np.zeros(ng, dtype=np.int64)
-        _gmoff = np.zeros(ng, dtype=np.int64)
-        vals, deltas, mus = [], [], []
-        off = doff = moff = 0
-        for k, g in enumerate(groups):
-            d = len(g.coords)
-            _gndim[k] = d
-            _gy[k, :d] = g.y_index
-            _gstart[k, :d] = g.start
-            _gstep[k, :d] = g.step
-            _gn[k, :d] = g.n
-            _gstride[k, :d] = g.strides
-            dl = [0]
-            for j in range(d):
-                sj = int(g.strides[j]) if int(g.n[j]) > 1 else 0
-                dl = [x for x in dl for _ in (0, 1)]
-                dl = [x + (i % 2) * sj for i, x in enumerate(dl)]
-            _gwidth[k] = g.values.shape[1]
-            _goff[k] = off
-            _gdoff[k] = doff
-            _gndelta[k] = len(dl)
-            _gmoff[k] = moff
-            vals.append(np.ascontiguousarray(g.values).ravel())
-            deltas += dl
-            if k < ng - 1:
-                mus += [int(i) for i in g.muscles]
-                moff += len(g.muscles)
-            off += g.values.size
-            doff += len(dl)
-        self._gvalues = np.concatenate(vals)
-        self._gdeltas = np.array(deltas, dtype=np.int64)
-        self._gmus = np.array(mus + [0], dtype=np.int64)
-        gi = np.zeros((ng, K_.GI_COLS), dtype=np.int64)
-        gf = np.zeros((ng, K_.GF_COLS))
-        gi[:, K_._GI_NDIM], gi[:, K_._GI_OFF], gi[:, K_._GI_WIDTH] = _gndim, _goff, _gwidth
-        gi[:, K_._GI_DOFF], gi[:, K_._GI_NDELTA], gi[:, K_._GI_MOFF] = _gdoff, _gndelta, _gmoff
-        gi[:, K_._GI_Y:K_._GI_Y + dmax] = _gy
-        gi[:, K_._GI_N:K_._GI_N + dmax] = _gn
-        gi[:, K_._GI_STRIDE:K_._GI_STRIDE + dmax] = _gstride
-        gf[:, K_._GF_START:K_._GF_START + dmax] = _gstart
-        gf[:, K_._GF_STEP:K_._GF_STEP + dmax] = _gstep
-        self._gint, self._gfloat = gi, gf
+        self._gint, self._gfloat, self._gdeltas, self._gvalues, self._gmus = tb.packed()
+        self._feat = np.zeros((self.n_muscles, 8))
+        self._lig = np.zeros(7)
         ck = self.checker
         self._ia, self._ib = np.asarray(ck.ia, dtype=np.int64), np.asarray(ck.ib, dtype=np.int64)
         self._ref = np.asarray(ck.ref, dtype=float)
         self._w = np.zeros(9)
-        self._feat = np.zeros((self.n_muscles, 8))
-        self._lig = np.zeros(7)
         # free-body constants
         Q = np.zeros(K_.Q_SIZE)
         Q[K_._Q_MT], Q[K_._Q_MF] = self._mt, self._mf

@@ -222,55 +222,82 @@ class CoefficientTables:
         vals[~ok] = np.nan
         return vals, ok
 
-    def _fast_setup(self):
-        groups = []
-        for g in list(self.groups) + [self.ligament]:
+    def packed(self) -> tuple:
+        """The tables laid out for the compiled lookup (:func:`lowlimb._rtkernels.lookup_packed`):
+        (gint, gfloat, gdeltas, values, gmus) — the ligament group last.  Computed once."""
+        cached = getattr(self, "_packed", None)
+        if cached is not None:
+            return cached
+        from . import _rtkernels as K_
+
+        groups = list(self.groups) + [self.ligament]
+        ng = len(groups)
+        dmax = max(len(g.coords) for g in groups)
+        _gy = np.zeros((ng, dmax), dtype=np.int64)
+        _gstart = np.zeros((ng, dmax))
+        _gstep = np.ones((ng, dmax))
+        _gn = np.ones((ng, dmax), dtype=np.int64)
+        _gstride = np.zeros((ng, dmax), dtype=np.int64)
+        _gndim = np.zeros(ng, dtype=np.int64)
+        _goff = np.zeros(ng, dtype=np.int64)
+        _gwidth = np.zeros(ng, dtype=np.int64)
+        _gdoff = np.zeros(ng, dtype=np.int64)
+        _gndelta = np.zeros(ng, dtype=np.int64)
+        _gmoff = np.zeros(ng, dtype=np.int64)
+        vals, deltas, mus = [], [], []
+        off = doff = moff = 0
+        for k, g in enumerate(groups):
             d = len(g.coords)
-            # corner order of itertools.product((0, 1), repeat=d): the first coordinate slowest;
-            # a one-node axis has no upper corner (its weight is 0): stay on the node
-            deltas = [0]
+            _gndim[k] = d
+            _gy[k, :d] = g.y_index
+            _gstart[k, :d] = g.start
+            _gstep[k, :d] = g.step
+            _gn[k, :d] = g.n
+            _gstride[k, :d] = g.strides
+            dl = [0]
             for j in range(d):
-                step_j = int(g.strides[j]) if int(g.n[j]) > 1 else 0
-                deltas = [x for x in deltas for _ in (0, 1)]
-                deltas = [x + (k % 2) * step_j for k, x in enumerate(deltas)]
-            groups.append((
-                [int(i) for i in g.y_index], [float(x) for x in g.start], [float(x) for x in g.step],
-                [max(int(x) - 2, 0) for x in g.n], [int(x) for x in g.strides], np.array(deltas, dtype=np.intp),
-                g.values, g.muscles, g.n_features, [float(n_) - 1 + EDGE_TOL_RAD / float(s_) for n_, s_ in zip(g.n, g.step)],
-            ))
-        object.__setattr__(self, "_fast", groups)
-        object.__setattr__(self, "_feat", np.empty((self.n_muscles, N_MUSCLE_FEATURES)))
-        return groups
+                sj = int(g.strides[j]) if int(g.n[j]) > 1 else 0
+                dl = [x for x in dl for _ in (0, 1)]
+                dl = [x + (i % 2) * sj for i, x in enumerate(dl)]
+            _gwidth[k] = g.values.shape[1]
+            _goff[k] = off
+            _gdoff[k] = doff
+            _gndelta[k] = len(dl)
+            _gmoff[k] = moff
+            vals.append(np.ascontiguousarray(g.values).ravel())
+            deltas += dl
+            if k < ng - 1:
+                mus += [int(i) for i in g.muscles]
+                moff += len(g.muscles)
+            off += g.values.size
+            doff += len(dl)
+        values = np.concatenate(vals)
+        gdeltas = np.array(deltas, dtype=np.int64)
+        gmus = np.array(mus + [0], dtype=np.int64)
+        gi = np.zeros((ng, K_.GI_COLS), dtype=np.int64)
+        gf = np.zeros((ng, K_.GF_COLS))
+        gi[:, K_._GI_NDIM], gi[:, K_._GI_OFF], gi[:, K_._GI_WIDTH] = _gndim, _goff, _gwidth
+        gi[:, K_._GI_DOFF], gi[:, K_._GI_NDELTA], gi[:, K_._GI_MOFF] = _gdoff, _gndelta, _gmoff
+        gi[:, K_._GI_Y:K_._GI_Y + dmax] = _gy
+        gi[:, K_._GI_N:K_._GI_N + dmax] = _gn
+        gi[:, K_._GI_STRIDE:K_._GI_STRIDE + dmax] = _gstride
+        gf[:, K_._GF_START:K_._GF_START + dmax] = _gstart
+        gf[:, K_._GF_STEP:K_._GF_STEP + dmax] = _gstep
+        out = (gi, gf, gdeltas, values, gmus)
+        object.__setattr__(self, "_packed", out)
+        return out
 
     def lookup_fast(self, y) -> tuple[np.ndarray, np.ndarray, bool]:
-        """Real-time :meth:`lookup`: ``y`` a sequence of 5 floats.  Returns (muscle features
-        (n, 8) — a buffer reused by the next call —, ligament features (7,), inside)."""
-        groups = getattr(self, "_fast", None) or self._fast_setup()
-        feat = self._feat
-        lig = None
-        last = len(groups) - 1
-        for gi, (yi, start, step, nmax, strides, deltas, values, muscles, nfeat, umax) in enumerate(groups):
-            base = 0
-            wc = [1.0]
-            for j, k in enumerate(yi):
-                u = (y[k] - start[j]) / step[j]
-                if not (-EDGE_TOL_RAD / step[j] <= u <= umax[j]):
-                    feat.fill(np.nan)
-                    return feat, None, False
-                u = min(max(u, 0.0), umax[j] - EDGE_TOL_RAD / step[j])
-                i = int(u)
-                if i > nmax[j]:
-                    i = nmax[j]
-                elif i < 0:
-                    i = 0
-                base += i * strides[j]
-                t = u - i
-                wc = [w for x in wc for w in (x * (1.0 - t), x * t)]
-            v = np.dot(wc, values[deltas + base])
-            if gi == last:
-                lig = v
-            else:
-                feat[muscles] = v.reshape(len(muscles), nfeat)
+        """:meth:`lookup` through the compiled kernel of the real-time step: (muscle features
+        (n, 8), ligament features (7,), inside).  Outside the workspace both are NaN."""
+        from . import _rtkernels as K_
+
+        gi, gf, gd, vals, gm = self.packed()
+        feat = np.full((self.n_muscles, N_MUSCLE_FEATURES), np.nan)
+        lig = np.full(N_LIGAMENT_FEATURES, np.nan)
+        if not K_.lookup_packed(np.asarray(y, dtype=float), gi, gf, gd, vals, gm, N_MUSCLE_FEATURES, feat, lig):
+            feat[:] = np.nan
+            return feat, None, False
         return feat, lig, True
 
     def lookup(self, y: np.ndarray) -> "TableLookup":
