@@ -418,7 +418,8 @@ def cmd_simulate(args) -> int:
 def cmd_report(args) -> int:
     from .report import report_main
 
-    return report_main(args.subject, args.trials, args.out, marker_map=args.marker_map, truth_paths=args.truth)
+    return report_main(args.subject, args.trials, args.out, marker_map=args.marker_map, truth_paths=args.truth,
+                       emg_map=args.emg_map)
 
 
 def cmd_view(args) -> int:
@@ -524,6 +525,7 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", required=True)
     rp.add_argument("--marker-map")
     rp.add_argument("--truth", nargs="+", help="one truth CSV per trial (simulated trials)")
+    rp.add_argument("--emg-map", help="the lab's EMG channel names, e.g. VL=RVASLAT,VM=RVASMED,BF=RBICFEM,GAS=RGASLAT")
     rp.set_defaults(func=cmd_report)
 
     v = sub.add_parser("view", help="inspect a subject (and a trial) with meshcat in a browser")

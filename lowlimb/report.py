@@ -1016,7 +1016,26 @@ def read_estimate_csv(path, *, model: str = "truth"):
     )
 
 
-def report_main(subject, trial_paths: Sequence, out_dir, *, marker_map=None, truth_paths: Sequence | None = None) -> int:
+def parse_emg_map(text: str | None) -> dict:
+    """``"VL=RVASLAT,VM=RVASMED"`` → {lab name: report channel}; the report channels are
+    VL, VM, BF and GAS."""
+    if not text:
+        return {}
+    out = {}
+    for item in str(text).split(","):
+        if "=" not in item:
+            raise InputError(f"--emg-map entries are CHANNEL=LAB_NAME (got {item!r}), e.g. VL=RVASLAT,VM=RVASMED")
+        ch, lab = (x.strip() for x in item.split("=", 1))
+        if ch not in ("VL", "VM", "BF", "GAS"):
+            raise InputError(f"--emg-map: unknown report channel {ch!r}; use VL, VM, BF or GAS")
+        if lab in out:
+            raise InputError(f"--emg-map names the lab channel {lab!r} twice")
+        out[lab] = ch
+    return out
+
+
+def report_main(subject, trial_paths: Sequence, out_dir, *, marker_map=None, truth_paths: Sequence | None = None,
+                emg_map: str | dict | None = None) -> int:
     """``lowlimb report SUBJECT TRIAL... --out DIR [--marker-map MAP] [--truth CSV...]``.
 
     Loads the subject with its tables (:func:`lowlimb.bundle.load_subject`), reads each
@@ -1043,8 +1062,13 @@ def report_main(subject, trial_paths: Sequence, out_dir, *, marker_map=None, tru
     stems = [p.stem for p in paths]
     names = [s if stems.count(s) == 1 else f"{p.parent.name}/{s}" for s, p in zip(stems, paths)]
     trials, truth = [], {}
+    rename = emg_map if isinstance(emg_map, dict) else parse_emg_map(emg_map)
     for k, (name, p) in enumerate(zip(names, paths)):
         tr = read_trial(p, marker_map=marker_map, side=side)
+        if rename and tr.emg is not None:
+            import dataclasses
+
+            tr = dataclasses.replace(tr, emg_names=tuple(rename.get(n, n) for n in tr.emg_names))
         ld = tr.metadata.get("load_kg")
         trials.append((name, tr, None if ld is None else float(ld)))
         if truth_paths is not None:

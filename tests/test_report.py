@@ -221,3 +221,16 @@ def test_other_bad_inputs(handle, trials, tmp_path):
         bad.write_text("time_s,x\n0,1\n")
         R.read_estimate_csv(bad)
     assert not (tmp_path / "index.html").exists()  # nothing written on bad input
+
+
+def test_emg_map_renames_lab_channels():
+    from lowlimb.report import parse_emg_map
+
+    assert parse_emg_map("VL=RVASLAT, VM=RVASMED") == {"RVASLAT": "VL", "RVASMED": "VM"}
+    assert parse_emg_map(None) == {}
+    with pytest.raises(InputError, match=r"CHANNEL=LAB_NAME"):
+        parse_emg_map("VL")
+    with pytest.raises(InputError, match=r"unknown report channel 'RF'"):
+        parse_emg_map("RF=RRECFEM")
+    with pytest.raises(InputError, match=r"names the lab channel 'X' twice"):
+        parse_emg_map("VL=X,VM=X")
