@@ -38,8 +38,7 @@ def main() -> None:
     rows.append(("model + muscle paths", time.perf_counter() - t0))
     ws = T.Workspace.default()
     if "--coarse" in sys.argv:
-        ws = T.Workspace.from_degrees(hip_flexion=(-10, 120, 10), hip_adduction=(-10, 10, 10), hip_rotation=(-10, 10, 10),
-                                      knee_flexion=(0, 120, 5), ankle_flexion=(-30, 40, 10))
+        ws = T.Workspace.coarse()
     t0 = time.perf_counter()
     tb = T.build_tables(model, ms, ws)
     rows.append((f"tables ({tb.n_values} values)", time.perf_counter() - t0))

@@ -32,8 +32,7 @@ def main() -> None:
     rate = 50.0 if quick else 100.0
     m = M.load_model("generic", floating=True)
     ms = MU.build_muscles(m.subject, "paper18")
-    ws = T.Workspace.from_degrees(hip_flexion=(-10, 120, 10), hip_adduction=(-10, 10, 10), hip_rotation=(-10, 10, 10),
-                                  knee_flexion=(0, 120, 2.5), ankle_flexion=(-30, 40, 5)) if quick else T.Workspace.default()
+    ws = T.Workspace.coarse(knee_step_deg=2.5, ankle_step_deg=5.0) if quick else T.Workspace.default()
     t0 = time.perf_counter()
     tb = T.build_tables(m, ms, ws)
     print(f"tables: {tb.n_values} values in {time.perf_counter() - t0:.1f} s")

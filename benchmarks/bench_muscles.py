@@ -38,9 +38,7 @@ def main() -> None:
     print_table("muscles, cost per call (µs)", rows, ("operation", "median_us", "p99_us"))
     print(f"QP / closed form cost ratio: {r_qp['median_us'] / r_cf['median_us']:.0f}×")
 
-    ws = T.Workspace.default() if "--full-tables" in sys.argv else T.Workspace.from_degrees(
-        hip_flexion=(-10, 120, 10), hip_adduction=(-10, 10, 10), hip_rotation=(-10, 10, 10),
-        knee_flexion=(0, 120, 2.5), ankle_flexion=(-30, 40, 5))
+    ws = T.Workspace.default() if "--full-tables" in sys.argv else T.Workspace.coarse(knee_step_deg=2.5, ankle_step_deg=5.0)
     t0 = time.perf_counter()
     tb = T.build_tables(m, ms, ws)
     el = time.perf_counter() - t0

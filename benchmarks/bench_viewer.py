@@ -25,8 +25,7 @@ def main() -> None:
     m = M.load_model("generic", floating=True)
     ms = MU.build_muscles(m.subject, "paper18")
     sim = SIM.squat(m, cycles=1, rate_hz=30)
-    ws = T.Workspace.from_degrees(hip_flexion=(-10, 120, 10), hip_adduction=(-10, 10, 10), hip_rotation=(-10, 10, 10),
-                                  knee_flexion=(-5, 120, 5), ankle_flexion=(-30, 40, 10))
+    ws = T.Workspace.coarse(knee_min_deg=-5.0)
     est = E.Estimator(m, ms, T.build_tables(m, ms, ws))
     tr = sim.trial
     ests = [est.step(tr.landmarks_m[i], tr.force_n[i], tr.moment_nm[i], tr.point_m[i]) for i in range(tr.n_frames)]

@@ -142,10 +142,7 @@ def cmd_tables(args) -> int:
     h = load_subject(args.subject, floating=True, muscle_set=args.muscle_set)
     ws = Workspace.default()
     if args.knee_step_deg:
-        lim = dict(ws.limits)
-        lo, hi, _ = lim["knee_flexion"]
-        lim["knee_flexion"] = (lo, hi, math.radians(args.knee_step_deg))
-        ws = Workspace(lim)
+        ws = ws.with_knee_step(args.knee_step_deg)
     t0 = time.perf_counter()
     t = build_tables(h.model, h.muscle_set, ws, progress=True)
     out = Path(args.out) if args.out else (Path(args.subject) / "tables.npz" if args.subject != "generic" else Path("tables.npz"))
@@ -244,8 +241,7 @@ def cmd_demo(args) -> int:
           f"(Halvorsen), four-bar fit RMS {cal.report['fourbar']['fit_rms_m'] * 1e3:.2f} mm")
     cm = model_from_subject(cal.subject, floating=True)
     cms = build_muscles(cal.subject, "paper18")
-    ws = Workspace.from_degrees(hip_flexion=(-10, 120, 10), hip_adduction=(-10, 10, 10), hip_rotation=(-10, 10, 10),
-                                knee_flexion=(-5, 120, 2.5), ankle_flexion=(-30, 40, 10))
+    ws = Workspace.coarse(knee_step_deg=2.5, knee_min_deg=-5.0)
     t0 = time.perf_counter()
     tables = build_tables(cm, cms, ws, progress=False)
     bundle = write_bundle(out / "bundle", cal.subject, cms, tables, cal.report)
@@ -304,12 +300,9 @@ def cmd_calibrate(args) -> int:
     ms = build_muscles(subj, args.muscle_set)
     ws = Workspace.default()
     if args.knee_step_deg:
-        lim = dict(ws.limits)
-        lim["knee_flexion"] = (lim["knee_flexion"][0], lim["knee_flexion"][1], math.radians(args.knee_step_deg))
-        ws = Workspace(lim)
+        ws = ws.with_knee_step(args.knee_step_deg)
     if args.coarse_tables:
-        ws = Workspace.from_degrees(hip_flexion=(-10, 120, 10), hip_adduction=(-10, 10, 10), hip_rotation=(-10, 10, 10),
-                                    knee_flexion=(0, 120, 5), ankle_flexion=(-30, 40, 10))
+        ws = Workspace.coarse()
     tables = build_tables(model, ms, ws, progress=not args.quiet)
     inputs = {k: v for k, v in (("static", args.static), ("hip", args.hip), ("knee", args.knee)) if v}
     out = write_bundle(args.out, subj, ms, tables, cal.report, inputs=inputs, clusters=cal.clusters)

@@ -23,7 +23,6 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
-from . import fourbar as fbk
 from .distribution import distribute_qp
 from .errors import ConvergenceError, InputError, LowLimbError
 from .kinematics import LandmarkChecker, coordinates_from_landmarks
@@ -351,56 +350,6 @@ class Estimator:
             resultant_n=out[:, 5:8], moment_residual_nm=out[:, 8], muscle_names=self.muscle_set.names, model="sgm",
             tau_inertia_nm=np.zeros(nf),
         )
-
-
-def _rodrigues(a, th):
-    c, s = np.cos(th), np.sin(th)
-    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    return np.eye(3)[None] + s[:, None, None] * K[None] + (1.0 - c)[:, None, None] * (K @ K)[None]
-
-
-def _knee_geometry_batch(subject, phi):
-    four = subject.knee.fourbar
-    R, p = fbk.coupler_pose(four, phi, check=False)
-    Rt = np.transpose(R, (0, 2, 1))
-    af = np.einsum("nij,nj->ni", Rt, four.acl_femur_m - p)
-    pf = np.einsum("nij,nj->ni", Rt, four.pcl_femur_m - p)
-    at, pt = four.acl_tibia_m, four.pcl_tibia_m
-    ua = (af - at) / np.linalg.norm(af - at, axis=1)[:, None]
-    up = (pf - pt) / np.linalg.norm(pf - pt, axis=1)[:, None]
-    # ICR: at + s ua = pt + r up
-    det = ua[:, 0] * (-up[:, 1]) - (-up[:, 0]) * ua[:, 1]
-    rhs = pt - at
-    s = (rhs[0] * (-up[:, 1]) - (-up[:, 0]) * rhs[1]) / det
-    icr = at + s[:, None] * ua
-    ey = subject.knee.plane_M_tibia_ref.rotation[:, 1]
-    nrm = -ey[:2] / np.linalg.norm(ey[:2])
-    return {"ua": ua, "up": up, "icr": icr, "n": nrm}
-
-
-def _solve_knee_batch(geoms, force, moment):
-    f2 = force[:, :2]
-    icr = geoms["icr"]
-    m_icr = moment[:, 2] - (icr[:, 0] * force[:, 1] - icr[:, 1] * force[:, 0])
-    n = geoms["n"]
-    out = {}
-    sols = {}
-    for which in ("ua", "up"):
-        u = geoms[which]
-        det = u[:, 0] * n[1] - n[0] * u[:, 1]
-        t = (-f2[:, 0] * n[1] + n[0] * f2[:, 1]) / det
-        nn = (u[:, 0] * (-f2[:, 1]) - (-f2[:, 0]) * u[:, 1]) / det
-        sols[which] = (t, nn)
-    ta, na = sols["ua"]
-    tp, npp = sols["up"]
-    acl_ok = (ta >= -1e-9) & (na >= -1e-9)
-    pcl_ok = (tp >= -1e-9) & (npp >= -1e-9) & ~acl_ok
-    out["acl"] = np.where(acl_ok, np.maximum(ta, 0.0), np.where(pcl_ok, 0.0, np.maximum(ta, 0.0) * (ta >= 0)))
-    out["pcl"] = np.where(pcl_ok, np.maximum(tp, 0.0), np.where(acl_ok, 0.0, np.maximum(tp, 0.0) * (ta < 0)))
-    out["contact"] = np.where(acl_ok, np.maximum(na, 0.0), np.where(pcl_ok, np.maximum(npp, 0.0), np.maximum(np.where(ta >= 0, na, npp), 0.0)))
-    out["admissible"] = acl_ok | pcl_ok
-    out["m_icr"] = m_icr
-    return out
 
 
 def _trial_arrays(trial):

@@ -93,6 +93,25 @@ class Workspace:
             ankle_flexion=(-30.0, 40.0, 5.0),
         )
 
+    @classmethod
+    def coarse(cls, *, knee_step_deg: float = 5.0, knee_min_deg: float = 0.0, ankle_step_deg: float = 10.0) -> "Workspace":
+        """A small grid for demos, tests and quick runs: hip flexion −10–120° (10°),
+        adduction and rotation ±10° (10°), knee ``knee_min_deg``–120°, ankle −30–40°."""
+        return cls.from_degrees(
+            hip_flexion=(-10.0, 120.0, 10.0),
+            hip_adduction=(-10.0, 10.0, 10.0),
+            hip_rotation=(-10.0, 10.0, 10.0),
+            knee_flexion=(knee_min_deg, 120.0, knee_step_deg),
+            ankle_flexion=(-30.0, 40.0, ankle_step_deg),
+        )
+
+    def with_knee_step(self, knee_step_deg: float) -> "Workspace":
+        """The same workspace with another knee-flexion step."""
+        lim = dict(self.limits)
+        lo, hi, _ = lim["knee_flexion"]
+        lim["knee_flexion"] = (lo, hi, math.radians(knee_step_deg))
+        return Workspace(lim)
+
     def to_json(self) -> dict:
         return {k: [float(x) for x in v] for k, v in self.limits.items()}
 
