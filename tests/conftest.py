@@ -53,3 +53,38 @@ def left_model():
 @pytest.fixture(scope="session")
 def left_data(left_model):
     return lm.create_data(left_model)
+
+
+# --------------------------------------------------------------------------------------
+# Shared by the estimation, knee and CLI tests (built once per session)
+# --------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def single_threaded_blas():
+    """Modules that run the FDM request this (``pytestmark``): run_fdm solves one 18-variable SLSQP per frame: multi-threaded BLAS is pure overhead
+    there, and on a loaded machine it slows the FDM ~5× (measured 1.5 ms instead of 15 µs
+    per SLSQP call).  threadpoolctl is optional; without it the tests only run slower."""
+    try:
+        from threadpoolctl import threadpool_limits
+    except ImportError:  # pragma: no cover
+        yield
+        return
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
+@pytest.fixture(scope="session")
+def muscles(floating_model):
+    """The paper's 18 muscles on the generic floating-base model."""
+    from lowlimb import muscles as MU
+
+    return MU.build_muscles(floating_model.subject, "paper18")
+
+
+@pytest.fixture(scope="session")
+def tables(floating_model, muscles):
+    """Coefficient tables of the generic subject on the coarse workspace (knee every 5°)."""
+    from lowlimb import tables as T
+
+    return T.build_tables(floating_model, muscles, T.Workspace.coarse())

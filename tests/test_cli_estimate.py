@@ -24,9 +24,7 @@ import pytest
 import lowlimb.bundle
 from lowlimb import cli
 from lowlimb import estimation as E
-from lowlimb import muscles as MU
 from lowlimb import simulate as SIM
-from lowlimb import tables as T
 from lowlimb.trial import Trial, read_trial, write_trial
 
 COORDS = ("hip_flexion", "hip_adduction", "hip_rotation", "knee_flexion", "ankle_flexion")
@@ -50,19 +48,6 @@ def _read_csv(path):
 # --------------------------------------------------------------------------------------
 # Fixtures
 # --------------------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def muscles(floating_model):
-    return MU.build_muscles(floating_model.subject, "paper18")
-
-
-@pytest.fixture(scope="module")
-def tables(floating_model, muscles):
-    ws = T.Workspace.from_degrees(hip_flexion=(-10, 120, 10), hip_adduction=(-10, 10, 10),
-                                  hip_rotation=(-10, 10, 10), knee_flexion=(0, 120, 5),
-                                  ankle_flexion=(-30, 40, 10))
-    return T.build_tables(floating_model, muscles, ws)
 
 
 @pytest.fixture(scope="module")

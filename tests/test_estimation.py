@@ -41,7 +41,6 @@ from lowlimb import fourbar as fbk
 from lowlimb import model as M
 from lowlimb import muscles as MU
 from lowlimb import simulate as SIM
-from lowlimb import tables as T
 from lowlimb.derivatives import cubic_fit_weights
 from lowlimb.errors import InputError
 from lowlimb.landmarks import LANDMARKS
@@ -63,36 +62,12 @@ EXACT_EQ10_REL_TOL = 1e-6  # FDM (quasi-static) forces vs eq. 10 with exact mome
 ICC_MIN, SEM_MAX_N = 0.99, 1.5  # the paper's Table 2 claims
 
 
+#: The FDM's per-frame SLSQP runs single-threaded (see conftest.single_threaded_blas).
+pytestmark = pytest.mark.usefixtures("single_threaded_blas")
+
 # --------------------------------------------------------------------------------------
 # Fixtures
 # --------------------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _single_threaded_blas():
-    """run_fdm solves one 18-variable SLSQP per frame: multi-threaded BLAS is pure overhead
-    there, and on a loaded machine it slows the FDM ~5× (measured 1.5 ms instead of 15 µs
-    per SLSQP call).  threadpoolctl is optional; without it the tests only run slower."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover
-        yield
-        return
-    with threadpool_limits(limits=1, user_api="blas"):
-        yield
-
-
-@pytest.fixture(scope="module")
-def muscles(floating_model):
-    return MU.build_muscles(floating_model.subject, "paper18")
-
-
-@pytest.fixture(scope="module")
-def tables(floating_model, muscles):
-    ws = T.Workspace.from_degrees(hip_flexion=(-10, 120, 10), hip_adduction=(-10, 10, 10),
-                                  hip_rotation=(-10, 10, 10), knee_flexion=(0, 120, 5),
-                                  ankle_flexion=(-30, 40, 10))
-    return T.build_tables(floating_model, muscles, ws)
 
 
 @pytest.fixture(scope="module")

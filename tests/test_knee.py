@@ -37,7 +37,6 @@ from lowlimb import estimation as E
 from lowlimb import fourbar as fbk
 from lowlimb import knee as K
 from lowlimb import model as M
-from lowlimb import muscles as MU
 from lowlimb import simulate as SIM
 from lowlimb import tables as T
 from lowlimb.realtime import FastChain
@@ -58,28 +57,12 @@ def _workspace(step_deg):
     )
 
 
+#: The FDM's per-frame SLSQP runs single-threaded (see conftest.single_threaded_blas).
+pytestmark = pytest.mark.usefixtures("single_threaded_blas")
+
 # --------------------------------------------------------------------------------------
 # Fixtures
 # --------------------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module", autouse=True)
-def _single_threaded_blas():
-    """run_fdm solves one 18-variable SLSQP per frame: multi-threaded BLAS is pure overhead
-    there, and on a loaded machine it slows the FDM ~5× (measured 1.5 ms instead of 15 µs
-    per SLSQP call).  threadpoolctl is optional; without it the tests only run slower."""
-    try:
-        from threadpoolctl import threadpool_limits
-    except ImportError:  # pragma: no cover
-        yield
-        return
-    with threadpool_limits(limits=1, user_api="blas"):
-        yield
-
-
-@pytest.fixture(scope="module")
-def muscles(floating_model):
-    return MU.build_muscles(floating_model.subject, "paper18")
 
 
 @pytest.fixture(scope="module")
